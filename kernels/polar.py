@@ -1,0 +1,106 @@
+"""Rotation of the polar decomposition A = R S of a 3x3 matrix, as Warp functions.
+
+Three methods, one speed/accuracy knob (see ``tools/tradeoff.py``):
+
+- ``"svd"``: ``wp.svd3`` in the run's precision, R = U Vᵀ. In float32 its
+  polar factor is off by up to ~1e-3 on near-rotations and much more on
+  badly conditioned inputs (measured against NumPy's float64 SVD).
+- ``"svd64"``: the same SVD promoted to float64 inside the kernel, rounded
+  back; exact to the run's precision at ~3x the cost of ``"svd"``.
+- ``"iterative"``: Müller et al. 2016, "A Robust Method to Extract the
+  Rotational Part of Deformations": a fixed number of quaternion updates,
+  warm-started from the previous substep's rotation, so that a slowly
+  turning object converges in one or two iterations.
+
+All three are scale invariant: A is normalised by its largest entry first,
+because ``wp.svd3`` uses absolute thresholds and loses accuracy on the tiny
+A_pq of small or light objects (1e-9 for a 1 mm, 1 g object).
+
+Every method returns a proper rotation (det R = +1), also for inverted
+shapes (det A < 0), where the orthogonal polar factor would be a reflection.
+"""
+
+import functools
+
+import warp as wp
+
+from .types import types_for
+
+POLAR_METHODS = ("svd", "svd64", "iterative")
+
+
+@functools.cache
+def polar_rotation_func(scalar, method: str, iterations: int = 4):
+    """Returns a Warp function ``polar(A: mat33, q_prev: quat) -> (mat33, quat)``.
+
+    Args:
+        scalar: ``wp.float32`` or ``wp.float64``.
+        method: one of :data:`POLAR_METHODS`.
+        iterations: quaternion updates per call for ``"iterative"``.
+
+    The function returns the rotation R and its quaternion. ``q_prev`` is the
+    warm start of the iterative method; the SVD methods return it unchanged
+    (they need no state).
+    """
+    t = types_for(scalar)
+    mat33, quat = t.mat33, t.quat
+
+    if method not in POLAR_METHODS:
+        raise ValueError(f"unknown polar decomposition {method!r}; expected one of {POLAR_METHODS}")
+
+    @wp.func
+    def normalised(A: mat33) -> mat33:
+        s = scalar(0.0)
+        for i in range(3):
+            for j in range(3):
+                s = wp.max(s, wp.abs(A[i, j]))
+        # An all-zero A (no mass, or every vertex at the centroid) has no
+        # rotation to recover; the identity comes out of every method.
+        if s > scalar(0.0):
+            return A * (scalar(1.0) / s)
+        return wp.identity(3, dtype=scalar)
+
+    if method == "svd":
+
+        @wp.func
+        def polar(A: mat33, q_prev: quat):
+            U = mat33()
+            sigma = t.vec3()
+            V = mat33()
+            wp.svd3(normalised(A), U, sigma, V)
+            return U * wp.transpose(V), q_prev
+
+        return polar
+
+    if method == "svd64":
+
+        @wp.func
+        def polar(A: mat33, q_prev: quat):
+            U = wp.mat33d()
+            sigma = wp.vec3d()
+            V = wp.mat33d()
+            wp.svd3(wp.mat33d(normalised(A)), U, sigma, V)
+            return mat33(U * wp.transpose(V)), q_prev
+
+        return polar
+
+    n_iter = int(iterations)
+    if n_iter < 1:
+        raise ValueError(f"iterative polar decomposition needs at least 1 iteration, got {iterations}")
+
+    @wp.func
+    def polar(A: mat33, q_prev: quat):
+        An = wp.transpose(normalised(A))  # rows of An are the columns of A
+        q = q_prev
+        for _ in range(n_iter):
+            Rt = wp.transpose(wp.quat_to_matrix(q))
+            omega = wp.cross(Rt[0], An[0]) + wp.cross(Rt[1], An[1]) + wp.cross(Rt[2], An[2])
+            denom = wp.abs(wp.dot(Rt[0], An[0]) + wp.dot(Rt[1], An[1]) + wp.dot(Rt[2], An[2]))
+            omega = omega * (scalar(1.0) / (denom + scalar(1.0e-9)))
+            w = wp.length(omega)
+            if w < scalar(1.0e-9):
+                break
+            q = wp.normalize(wp.quat_from_axis_angle(omega / w, w) * q)
+        return wp.quat_to_matrix(q), q
+
+    return polar

@@ -1,0 +1,60 @@
+"""Warp vector and matrix types of one scalar precision.
+
+Every kernel factory takes a scalar type (``wp.float32`` or ``wp.float64``) and
+builds its kernels from the :class:`Types` of that precision, so that a whole
+run is in one precision without duplicated kernel source.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import warp as wp
+
+# Object models, as stored in ``Model.object_model``.
+MODEL_RIGID = 0
+MODEL_LINEAR = 1
+MODEL_QUADRATIC = 2
+
+MODEL_NAMES = {"rigid": MODEL_RIGID, "linear": MODEL_LINEAR, "quadratic": MODEL_QUADRATIC}
+
+
+@dataclass(frozen=True)
+class Types:
+    """Warp types of one precision.
+
+    Attributes:
+        scalar: ``wp.float32`` or ``wp.float64``.
+        vec3: 3-vector.
+        vec9: 9-vector, the quadratic rest coordinates q~ = [x, y, z, x², y², z², xy, yz, zx].
+        mat33: 3x3 matrix.
+        mat39: 3x9 matrix, the quadratic deformation map.
+        mat99: 9x9 matrix, the quadratic rest moment inverse.
+        quat: unit quaternion (x, y, z, w).
+    """
+
+    scalar: type
+    vec3: type
+    vec9: type
+    mat33: type
+    mat39: type
+    mat99: type
+    quat: type
+
+
+@functools.cache
+def types_for(scalar) -> Types:
+    """Returns the :class:`Types` of the precision ``scalar`` (``wp.float32`` or ``wp.float64``)."""
+    if scalar not in (wp.float32, wp.float64):
+        raise ValueError(f"unsupported scalar type {scalar!r}")
+    f32 = scalar == wp.float32
+    return Types(
+        scalar=scalar,
+        vec3=wp.vec3f if f32 else wp.vec3d,
+        vec9=wp.types.vector(9, scalar),
+        mat33=wp.mat33f if f32 else wp.mat33d,
+        mat39=wp.types.matrix((3, 9), scalar),
+        mat99=wp.types.matrix((9, 9), scalar),
+        quat=wp.quatf if f32 else wp.quatd,
+    )

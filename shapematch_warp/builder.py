@@ -1,0 +1,464 @@
+"""ModelBuilder: turns meshes, poses and materials into one batched :class:`Model`.
+
+All rest-shape quantities (masses, rest offsets, A_qq⁻¹ and the quadratic
+Ã_qq⁻¹) are computed here once, on the host, in float64, and cached per
+distinct mesh and scale, so that a scene of 10 000 copies of a few meshes
+builds in well under a second.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .kernels.types import MODEL_NAMES, MODEL_QUADRATIC, types_for
+from .model import Ground, Model
+
+PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
+
+# Eigenvalues of A_qq (and Ã_qq) below this fraction of the largest are
+# treated as zero: a planar, collinear or box-corner rest shape has no extent
+# (or no quadratic mode) in that direction, and a pseudo-inverse maps it to
+# zero instead of amplifying round-off.
+PINV_RTOL = 1.0e-9
+
+
+@dataclass(frozen=True)
+class Material:
+    """How an object deforms.
+
+    Attributes:
+        model: ``"rigid"``, ``"linear"`` or ``"quadratic"``.
+        stiffness: k [1/s²], time-step independent: alpha = min(1, k h²) per
+            substep of length h. The goal pulls each vertex with an
+            acceleration k (g - x), so sqrt(k) is the jiggle's angular
+            frequency [rad/s].
+        alpha: raw per-substep alpha in (0, 1] (Müller's form), instead of
+            ``stiffness``. Time-step dependent: the same alpha is a stiffer
+            material at more substeps.
+        beta: blend of the linear (or quadratic) fit with the rotation, in [0, 1].
+        damping: c [1/s], time-step independent: velocity kept per substep
+            is exp(-c h).
+    """
+
+    model: str = "linear"
+    stiffness: float | None = None
+    alpha: float | None = None
+    beta: float = 0.5
+    damping: float = 0.0
+
+    def __post_init__(self):
+        if self.model not in MODEL_NAMES:
+            raise ValueError(f"model must be one of {sorted(MODEL_NAMES)}, got {self.model!r}")
+        if self.stiffness is not None and self.alpha is not None:
+            raise ValueError("give stiffness or alpha, not both")
+        if self.stiffness is None and self.alpha is None:
+            object.__setattr__(self, "stiffness", 400.0)
+        if self.stiffness is not None and not (math.isfinite(self.stiffness) and self.stiffness >= 0.0):
+            raise ValueError(f"stiffness must be finite and >= 0 [1/s²], got {self.stiffness}")
+        if self.alpha is not None and not (math.isfinite(self.alpha) and 0.0 < self.alpha <= 1.0):
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if not (math.isfinite(self.beta) and 0.0 <= self.beta <= 1.0):
+            raise ValueError(f"beta must be in [0, 1], got {self.beta}")
+        if not (math.isfinite(self.damping) and self.damping >= 0.0):
+            raise ValueError(f"damping must be finite and >= 0 [1/s], got {self.damping}")
+
+
+@dataclass
+class _RestShape:
+    """Mass-normalised rest data of one mesh at one scale (total mass 1)."""
+
+    weights: np.ndarray  # vertex mass fractions, sum 1, [n]
+    rest: np.ndarray  # rest offsets from the centre of mass [m], [n, 3]
+    com: np.ndarray  # centre of mass in mesh coordinates [m], [3]
+    volume: float  # enclosed volume [m³], NaN if not closed
+    aqq_inv: np.ndarray  # (Σ w q qᵀ)⁻¹ [1/m²], [3, 3]
+    aqq_inv_quad: np.ndarray  # (Σ w q~ q~ᵀ)⁻¹, [9, 9]
+    mq_quad: np.ndarray  # Σ w q~, [9]
+    size: float  # RMS radius sqrt(tr Σ w q qᵀ) [m]; q~ uses q²/size (see Model)
+
+
+def quad_coords(q: np.ndarray, inv_size: float) -> np.ndarray:
+    """q~ = [x, y, z, x², y², z², xy, yz, zx] / (1, 1, 1, L, ..., L) of rest offsets q [n, 3] -> [n, 9].
+
+    The quadratic terms are divided by the object's size L = 1/inv_size so
+    that every entry of q~ is in metres: Ã_qq then has entries of one scale
+    and stays well conditioned in float32 for objects of any size.
+    """
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    s = inv_size
+    return np.stack([x, y, z, x * x * s, y * y * s, z * z * s, x * y * s, y * z * s, z * x * s], axis=1)
+
+
+def _pinv_sym(a: np.ndarray) -> np.ndarray:
+    """Pseudo-inverse of a symmetric positive semi-definite matrix, small modes dropped."""
+    lam, vec = np.linalg.eigh(a)
+    top = lam.max(initial=0.0)
+    inv = np.where(lam > PINV_RTOL * top, 1.0 / np.where(lam > 0, lam, 1.0), 0.0) if top > 0 else 0 * lam
+    return (vec * inv) @ vec.T
+
+
+def _volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume [m³] of a closed, consistently wound mesh; NaN if not closed."""
+    if len(faces) == 0:
+        return math.nan
+    # Closed and consistently wound: every directed edge appears once and
+    # its reverse once.
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    fwd = e[:, 0].astype(np.int64) * (len(vertices) + 1) + e[:, 1]
+    rev = e[:, 1].astype(np.int64) * (len(vertices) + 1) + e[:, 0]
+    if len(np.unique(fwd)) != len(fwd) or not np.array_equal(np.sort(fwd), np.sort(rev)):
+        return math.nan
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _rest_shape(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray | None) -> _RestShape:
+    n = len(vertices)
+    if weights is None:
+        if len(faces):
+            # Area lumping: each triangle gives a third of its area to each corner.
+            a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+            area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+            w = np.zeros(n)
+            for k in range(3):
+                np.add.at(w, faces[:, k], area / 3.0)
+        else:
+            w = np.zeros(n)
+        if not w.sum() > 0.0:
+            # No faces or zero area (point sets, degenerate test shapes): equal masses.
+            w = np.ones(n)
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    com = w @ vertices
+    rest = vertices - com
+    aqq = np.einsum("i,ij,ik->jk", w, rest, rest)
+    size = math.sqrt(max(np.trace(aqq), 0.0)) or 1.0
+    qt = quad_coords(rest, 1.0 / size)
+    aqq_quad = np.einsum("i,ij,ik->jk", w, qt, qt)
+    return _RestShape(
+        weights=w,
+        rest=rest,
+        com=com,
+        volume=_volume(vertices, faces),
+        aqq_inv=_pinv_sym(aqq),
+        aqq_inv_quad=_pinv_sym(aqq_quad),
+        mq_quad=w @ qt,
+        size=size,
+    )
+
+
+def _rotation_matrix(rotation) -> np.ndarray:
+    """3x3 rotation from None, a 3x3 matrix or a quaternion (x, y, z, w)."""
+    if rotation is None:
+        return np.eye(3)
+    r = np.asarray(rotation, dtype=np.float64)
+    if r.shape == (3, 3):
+        if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+            raise ValueError("rotation matrix must be a proper rotation (orthonormal, det +1)")
+        return r
+    if r.shape == (4,):
+        norm = np.linalg.norm(r)
+        if not norm > 0:
+            raise ValueError("rotation quaternion must be non-zero")
+        x, y, z, w = r / norm
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+    raise ValueError("rotation must be a 3x3 matrix or a quaternion (x, y, z, w)")
+
+
+def _quat_from_matrix(r: np.ndarray) -> np.ndarray:
+    """Quaternion (x, y, z, w) of a proper rotation matrix."""
+    tr = np.trace(r)
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diagonal(r)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
+        q = [0.0, 0.0, 0.0, (r[k, j] - r[j, k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (r[j, i] + r[i, j]) / s
+        q[k] = (r[k, i] + r[i, k]) / s
+    q = np.array(q)
+    return q / np.linalg.norm(q)
+
+
+def _vec3(value, what: str) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} must be 3 finite numbers, got {value!r}")
+    return a
+
+
+@dataclass
+class _Object:
+    name: str
+    shape_key: tuple
+    faces: np.ndarray
+    model: int
+    material: Material
+    mass: float
+    rotation: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    angular_velocity: np.ndarray
+    pinned: np.ndarray | None
+
+
+class ModelBuilder:
+    """Collects objects and builds one batched :class:`Model`.
+
+    Example:
+        >>> b = ModelBuilder()
+        >>> b.set_ground(height=0.0, restitution=0.3, friction=0.5)
+        >>> b.add_object(vertices, faces, Material(model="quadratic"), position=(0, 0, 2))
+        >>> model = b.finalize(device="cpu")
+    """
+
+    def __init__(self, gravity: Sequence[float] = (0.0, 0.0, -9.81)):
+        """Args:
+        gravity: gravitational acceleration [m/s²], Z up by default.
+        """
+        self.gravity = tuple(float(g) for g in _vec3(gravity, "gravity"))
+        self.ground: Ground | None = None
+        self._objects: list[_Object] = []
+        self._shapes: dict[tuple, _RestShape] = {}
+        self._shape_vertices: dict[tuple, np.ndarray] = {}
+
+    @property
+    def object_count(self) -> int:
+        """Number of objects added so far."""
+        return len(self._objects)
+
+    def set_ground(self, height: float = 0.0, restitution: float = 0.4, friction: float = 0.5) -> None:
+        """Adds the ground plane z = height [m] with restitution in [0, 1] and friction >= 0."""
+        if not math.isfinite(height):
+            raise ValueError(f"ground height must be finite, got {height}")
+        if not (0.0 <= restitution <= 1.0):
+            raise ValueError(f"ground restitution must be in [0, 1], got {restitution}")
+        if not (math.isfinite(friction) and friction >= 0.0):
+            raise ValueError(f"ground friction must be finite and >= 0, got {friction}")
+        self.ground = Ground(float(height), float(restitution), float(friction))
+
+    def add_object(
+        self,
+        vertices: np.ndarray,
+        faces: np.ndarray | None,
+        material: Material | None = None,
+        *,
+        mass: float | None = None,
+        density: float | None = None,
+        position: Sequence[float] = (0.0, 0.0, 0.0),
+        rotation=None,
+        scale: float | Sequence[float] = 1.0,
+        velocity: Sequence[float] = (0.0, 0.0, 0.0),
+        angular_velocity: Sequence[float] = (0.0, 0.0, 0.0),
+        pinned: Sequence[int] | np.ndarray | None = None,
+        vertex_weights: np.ndarray | None = None,
+        name: str | None = None,
+    ) -> int:
+        """Adds one object and returns its index.
+
+        Args:
+            vertices: mesh vertices [m], shape [n, 3] (n >= 1). Every vertex is a particle.
+            faces: triangles, int [F, 3], or None for a point set (equal masses).
+            material: deformation model and parameters (default: ``Material()``).
+            mass: total mass [kg] (default 1 kg unless ``density`` is given).
+            density: [kg/m³], times the enclosed volume of the (closed) mesh.
+            position: translation of the mesh origin [m].
+            rotation: None, a 3x3 rotation matrix or a quaternion (x, y, z, w),
+                about the mesh origin.
+            scale: uniform or per-axis scale of the rest shape, applied first.
+            velocity: initial linear velocity [m/s].
+            angular_velocity: initial angular velocity about the centre of mass [rad/s].
+            pinned: indices of kinematic vertices (they never move; they keep
+                their mass in the centroid and A_pq).
+            vertex_weights: relative vertex masses instead of area lumping, [n].
+            name: object name (for USD); default ``object_<index>``.
+
+        Vertex masses default to area lumping,
+        m_i = M · (Σ_{t ∋ i} area_t / 3) / total area.
+        """
+        material = material or Material()
+        index = len(self._objects)
+        name = name if name is not None else f"object_{index}"
+        v = np.asarray(vertices, dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+            raise ValueError(f"object {name!r}: vertices must have shape [n, 3] with n >= 1, got {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"object {name!r}: vertices must be finite")
+        f = np.zeros((0, 3), np.int32) if faces is None else np.asarray(faces)
+        if f.size and (f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v)):
+            raise ValueError(f"object {name!r}: faces must be int [F, 3] indices into the vertices")
+        f = f.reshape(-1, 3).astype(np.int32)
+        s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,))
+        if not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError(f"object {name!r}: scale must be > 0, got {scale!r}")
+
+        if vertex_weights is not None:
+            vw = np.asarray(vertex_weights, dtype=np.float64)
+            if vw.shape != (len(v),) or not np.all(np.isfinite(vw)) or np.any(vw <= 0):
+                raise ValueError(f"object {name!r}: vertex_weights must be {len(v)} positive numbers")
+            weights_key = vw.tobytes()
+        else:
+            vw, weights_key = None, None
+        # Copies share one array (and faces): key on identity, but keep the
+        # array alive so the id is not reused while the builder exists.
+        key = (id(vertices), id(faces), tuple(s), weights_key)
+        if key not in self._shapes:
+            self._shapes[key] = _rest_shape(v * s, f, vw)
+            self._shape_vertices[key] = (vertices, faces)
+        shape = self._shapes[key]
+
+        if mass is not None and density is not None:
+            raise ValueError(f"object {name!r}: give mass or density, not both")
+        if density is not None:
+            if not (math.isfinite(density) and density > 0):
+                raise ValueError(f"object {name!r}: density must be > 0 [kg/m³], got {density}")
+            if not (shape.volume > 0):
+                raise ValueError(
+                    f"object {name!r}: density needs a closed, outward-wound mesh (its volume is "
+                    f"{shape.volume:.3g} m³); give a mass instead"
+                )
+            m = density * shape.volume
+        else:
+            m = 1.0 if mass is None else mass
+            if not (math.isfinite(m) and m > 0):
+                raise ValueError(f"object {name!r}: mass must be > 0 [kg], got {m}")
+
+        pins = None
+        if pinned is not None:
+            pins = np.unique(np.asarray(pinned, dtype=np.int64).ravel())
+            if pins.size and (pins.min() < 0 or pins.max() >= len(v)):
+                raise ValueError(f"object {name!r}: pinned vertex index out of range 0..{len(v) - 1}")
+            pins = pins if pins.size else None
+
+        self._objects.append(
+            _Object(
+                name=name,
+                shape_key=key,
+                faces=f,
+                model=MODEL_NAMES[material.model],
+                material=material,
+                mass=float(m),
+                rotation=_rotation_matrix(rotation),
+                position=_vec3(position, f"object {name!r}: position"),
+                velocity=_vec3(velocity, f"object {name!r}: velocity"),
+                angular_velocity=_vec3(angular_velocity, f"object {name!r}: angular_velocity"),
+                pinned=pins,
+            )
+        )
+        return index
+
+    def object_rest_shape(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rest offsets q [m] and vertex masses [kg] of object ``index`` (float64, host)."""
+        obj = self._objects[index]
+        shape = self._shapes[obj.shape_key]
+        return shape.rest, shape.weights * obj.mass
+
+    def finalize(self, device=None, precision: str = "float32") -> Model:
+        """Builds the :class:`Model` on ``device`` (default: Warp's default device).
+
+        Args:
+            device: Warp device, e.g. ``"cpu"`` or ``"cuda:0"``.
+            precision: ``"float32"`` or ``"float64"`` for the whole run.
+        """
+        if not self._objects:
+            raise ValueError("the model has no objects")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        scalar = PRECISIONS[precision]
+        t = types_for(scalar)
+        device = wp.get_device(device)
+        objs = self._objects
+        shapes = [self._shapes[o.shape_key] for o in objs]
+        counts = np.array([len(s.rest) for s in shapes], dtype=np.int64)
+        start = np.zeros(len(objs) + 1, dtype=np.int64)
+        np.cumsum(counts, out=start[1:])
+        if start[-1] >= 2**31:
+            raise ValueError(f"too many vertices for int32 offsets: {start[-1]}")
+        masses = np.array([o.mass for o in objs])
+
+        rest = np.concatenate([s.rest for s in shapes])
+        vmass = np.concatenate([s.weights * o.mass for s, o in zip(shapes, objs, strict=True)])
+        x0 = np.empty_like(rest)
+        v0 = np.empty_like(rest)
+        rot0 = np.empty((len(objs), 4))
+        for k, (o, s) in enumerate(zip(objs, shapes, strict=True)):
+            sl = slice(start[k], start[k + 1])
+            rq = s.rest @ o.rotation.T
+            # The mesh origin goes to `position`; the centre of mass is rotated with it.
+            x0[sl] = o.position + o.rotation @ s.com + rq
+            v0[sl] = o.velocity + np.cross(o.angular_velocity, rq)
+            rot0[k] = _quat_from_matrix(o.rotation)
+        pinned = np.zeros(int(start[-1]), dtype=np.uint8)
+        has_pins = False
+        for k, o in enumerate(objs):
+            if o.pinned is not None:
+                pinned[start[k] + o.pinned] = 1
+                has_pins = True
+
+        stiffness = np.array([np.nan if o.material.stiffness is None else o.material.stiffness for o in objs])
+        alpha_raw = np.array([np.nan if o.material.alpha is None else o.material.alpha for o in objs])
+        model_ids = np.array([o.model for o in objs], dtype=np.int32)
+        has_quad = bool(np.any(model_ids == MODEL_QUADRATIC))
+
+        def arr(a, dtype):
+            return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
+
+        n_quad = len(objs) if has_quad else 1
+        return Model(
+            device=device,
+            precision=precision,
+            scalar=scalar,
+            gravity=self.gravity,
+            ground=self.ground,
+            object_count=len(objs),
+            vertex_count=int(start[-1]),
+            object_vertex_start=arr(start.astype(np.int32), wp.int32),
+            object_model=arr(model_ids, wp.int32),
+            object_mass=arr(masses, scalar),
+            object_beta=arr([o.material.beta for o in objs], scalar),
+            object_stiffness=arr(stiffness, scalar),
+            object_alpha_raw=arr(alpha_raw, scalar),
+            object_damping=arr([o.material.damping for o in objs], scalar),
+            object_aqq_inv=arr(
+                np.stack([s.aqq_inv / o.mass for s, o in zip(shapes, objs, strict=True)]), t.mat33
+            ),
+            object_aqq_inv_quad=arr(
+                np.stack([s.aqq_inv_quad / o.mass for s, o in zip(shapes, objs, strict=True)])
+                if has_quad
+                else np.zeros((n_quad, 9, 9)),
+                t.mat99,
+            ),
+            object_quad_inv_size=arr([1.0 / s.size for s in shapes], scalar),
+            object_mq_quad=arr(
+                np.stack([s.mq_quad * o.mass for s, o in zip(shapes, objs, strict=True)])
+                if has_quad
+                else np.zeros((n_quad, 9)),
+                t.vec9,
+            ),
+            vertex_rest=arr(rest, t.vec3),
+            vertex_mass=arr(vmass, scalar),
+            vertex_pinned=arr(pinned if has_pins else np.zeros(1, np.uint8), wp.uint8),
+            initial_positions=x0,
+            initial_velocities=v0,
+            initial_rotations=rot0,
+            object_names=[o.name for o in objs],
+            object_faces=[o.faces for o in objs],
+            host_object_vertex_start=start,
+            host_object_model=model_ids,
+            has_pins=has_pins,
+        )

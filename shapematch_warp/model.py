@@ -1,0 +1,133 @@
+"""Model (static, built once) and State (what a step changes) of a batch.
+
+Arrays are flat over all vertices of all objects (structure of arrays), with
+CSR offsets per object. Shapes use V = vertex count, O = object count.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .kernels.types import MODEL_LINEAR, MODEL_QUADRATIC, types_for
+
+
+@dataclass
+class Ground:
+    """Ground plane z = height.
+
+    Attributes:
+        height: plane height [m].
+        restitution: normal velocity kept after a bounce, in [0, 1].
+        friction: Coulomb friction coefficient, >= 0.
+    """
+
+    height: float = 0.0
+    restitution: float = 0.4
+    friction: float = 0.5
+
+
+@dataclass
+class Model:
+    """Static description of a batch of objects, on one device, in one precision.
+
+    Device arrays (``wp.array``):
+        object_vertex_start: first vertex of each object, shape [O + 1], int32 (CSR).
+        object_model: 0 rigid, 1 linear, 2 quadratic, shape [O], int32.
+        object_mass: total mass [kg], shape [O].
+        object_beta: linear/quadratic blend β, shape [O].
+        object_stiffness: k [1/s²], shape [O]; alpha = min(1, k h²). NaN where a raw alpha is given.
+        object_alpha_raw: per-step alpha (time-step dependent), shape [O]; NaN where stiffness is given.
+        object_damping: c [1/s], shape [O]; velocity kept per step exp(-c h).
+        object_aqq_inv: (Σ m q qᵀ)⁻¹ [1/(kg m²)], shape [O], mat33.
+        object_aqq_inv_quad: (Σ m q~ q~ᵀ)⁻¹, regularised, shape [O], 9x9 (zeros when no quadratic object).
+        object_quad_inv_size: 1/L [1/m], L the object's RMS rest radius; the
+            quadratic coordinates are q~ = [x, y, z, x²/L, y²/L, z²/L, xy/L, yz/L, zx/L],
+            all in metres, so that Ã_qq stays well conditioned at any size, shape [O].
+        object_mq_quad: Σ m q~ [kg m], shape [O], vec9.
+        vertex_rest: rest offset q from the object's rest centre of mass [m], shape [V], vec3.
+        vertex_mass: vertex masses [kg], shape [V].
+        vertex_pinned: 1 for kinematic (pinned) vertices, shape [V], uint8 (size 1 if none).
+
+    Host data:
+        object_names, object_faces (int32 [F, 3] per object, shared between
+        copies of one mesh), ground (or None), gravity [m/s²], precision.
+    """
+
+    device: wp.context.Device
+    precision: str
+    scalar: type
+    gravity: tuple[float, float, float]
+    ground: Ground | None
+    object_count: int
+    vertex_count: int
+
+    object_vertex_start: wp.array
+    object_model: wp.array
+    object_mass: wp.array
+    object_beta: wp.array
+    object_stiffness: wp.array
+    object_alpha_raw: wp.array
+    object_damping: wp.array
+    object_aqq_inv: wp.array
+    object_aqq_inv_quad: wp.array
+    object_quad_inv_size: wp.array
+    object_mq_quad: wp.array
+    vertex_rest: wp.array
+    vertex_mass: wp.array
+    vertex_pinned: wp.array
+
+    # Initial state (host, float64) and host-side descriptions.
+    initial_positions: np.ndarray
+    initial_velocities: np.ndarray
+    initial_rotations: np.ndarray
+    object_names: list[str]
+    object_faces: list[np.ndarray]
+    host_object_vertex_start: np.ndarray
+    host_object_model: np.ndarray
+    has_pins: bool
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def has_linear(self) -> bool:
+        """True if any object uses the linear model."""
+        return bool(np.any(self.host_object_model == MODEL_LINEAR))
+
+    @property
+    def has_quadratic(self) -> bool:
+        """True if any object uses the quadratic model."""
+        return bool(np.any(self.host_object_model == MODEL_QUADRATIC))
+
+    def state(self) -> State:
+        """Returns a new State at the model's initial positions and velocities."""
+        t = types_for(self.scalar)
+        with wp.ScopedDevice(self.device):
+            return State(
+                x=wp.array(self.initial_positions, dtype=t.vec3),
+                v=wp.array(self.initial_velocities, dtype=t.vec3),
+                object_rotation=wp.array(self.initial_rotations, dtype=t.quat),
+            )
+
+
+@dataclass
+class State:
+    """What a substep changes.
+
+    Attributes:
+        x: vertex positions [m], shape [V], vec3.
+        v: vertex velocities [m/s], shape [V], vec3.
+        object_rotation: rotation of each object's match (quaternion x, y, z, w),
+            shape [O]; the warm start of the iterative polar decomposition.
+    """
+
+    x: wp.array
+    v: wp.array
+    object_rotation: wp.array
+
+    def assign(self, other: State) -> None:
+        """Copies ``other`` into this state (no allocation)."""
+        self.x.assign(other.x)
+        self.v.assign(other.v)
+        self.object_rotation.assign(other.object_rotation)

@@ -1,0 +1,212 @@
+"""Solver: advances a State by substeps of one fixed length, in place.
+
+On Warp's CPU device a launch runs on one thread, so the batch is split
+into contiguous shards of objects of about equal cost, and each shard is
+launched from its own Python thread (the native call drops the GIL). Objects
+do not interact, so shards only meet at the end of :meth:`Solver.advance`.
+Each shard's substeps are captured once per state as a graph (CPU graphs
+replay in C++; on CUDA one CUDA graph), so a frame costs one replay per
+shard, not one Python launch per substep.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .kernels.polar import POLAR_METHODS
+from .kernels.shape_match import StepFeatures, step_kernel
+from .kernels.types import types_for
+from .model import Model, State
+
+# A shard's cost model: per-object work (the polar decomposition and the
+# goal map) is worth about this many vertices (measured: one float64-promoted
+# SVD ~ 1.5 µs against ~12 ns per vertex).
+_OBJECT_COST_IN_VERTICES = 100
+
+
+@dataclass
+class Diagnostics:
+    """Per-object and per-vertex intermediate results of the last substep.
+
+    Written only by a solver made with ``diagnostics=True`` (tests, tools).
+
+    Attributes:
+        centroid: centre of mass [m], shape [O], vec3.
+        rotation: polar rotation R of A_pq, shape [O], mat33.
+        transform: goal map T (3x9: linear block first; zero quadratic block
+            for rigid and linear objects), shape [O].
+        goal: goal position g of each vertex [m], shape [V], vec3.
+    """
+
+    centroid: wp.array
+    rotation: wp.array
+    transform: wp.array
+    goal: wp.array
+
+
+def _split_shards(model: Model, n: int) -> list[tuple[int, int]]:
+    """Contiguous (first object, object count) ranges of about equal cost."""
+    counts = np.diff(model.host_object_vertex_start) + _OBJECT_COST_IN_VERTICES
+    cum = np.cumsum(counts)
+    bounds = [0]
+    for k in range(1, n):
+        bounds.append(int(np.searchsorted(cum, cum[-1] * k / n)))
+    bounds.append(model.object_count)
+    bounds = sorted(set(bounds))
+    return [(a, b - a) for a, b in itertools.pairwise(bounds) if b > a]
+
+
+class Solver:
+    """Advances a :class:`State` of a :class:`Model` by substeps of length ``dt``.
+
+    Stepping is in place: ``step(state)`` overwrites ``state``. All scratch
+    is allocated here, none per step.
+
+    Args:
+        model: the batch.
+        dt: substep length h [s].
+        polar: polar decomposition, one of ``"svd"``, ``"svd64"``, ``"iterative"``.
+        polar_iterations: iterations of ``"iterative"``.
+        threads: CPU shards launched in parallel (default: the CPU count);
+            ignored on CUDA.
+        diagnostics: also write :class:`Diagnostics` (slower; for tests).
+    """
+
+    def __init__(
+        self,
+        model: Model,
+        dt: float,
+        *,
+        polar: str = "svd64",
+        polar_iterations: int = 4,
+        threads: int | None = None,
+        diagnostics: bool = False,
+    ):
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"substep length must be > 0 [s], got {dt}")
+        if polar not in POLAR_METHODS:
+            raise ValueError(f"polar must be one of {POLAR_METHODS}, got {polar!r}")
+        if polar == "iterative" and polar_iterations < 1:
+            raise ValueError(f"polar_iterations must be >= 1, got {polar_iterations}")
+        self.model = model
+        self.dt = float(dt)
+        self.device = model.device
+        scalar = model.scalar
+        t = types_for(scalar)
+        self.features = StepFeatures(
+            linear=model.has_linear,
+            quadratic=model.has_quadratic,
+            ground=model.ground is not None,
+            pins=model.has_pins,
+            polar=polar,
+            polar_iterations=int(polar_iterations) if polar == "iterative" else 0,
+            diagnostics=diagnostics,
+        )
+        self.kernel = step_kernel(scalar, self.features)
+
+        # Material parameters at this step length: physical k and c become
+        # the per-step alpha and velocity factor.
+        h = self.dt
+        stiffness = model.object_stiffness.numpy().astype(np.float64)
+        alpha_raw = model.object_alpha_raw.numpy().astype(np.float64)
+        alpha = np.where(np.isnan(alpha_raw), np.minimum(1.0, stiffness * h * h), alpha_raw)
+        keep = np.exp(-model.object_damping.numpy().astype(np.float64) * h)
+        with wp.ScopedDevice(self.device):
+            self.object_alpha = wp.array(alpha, dtype=scalar)
+            self.object_keep = wp.array(keep, dtype=scalar)
+            nv = model.vertex_count if diagnostics else 1
+            no = model.object_count if diagnostics else 1
+            self.diagnostics = Diagnostics(
+                centroid=wp.zeros(no, dtype=t.vec3),
+                rotation=wp.zeros(no, dtype=t.mat33),
+                transform=wp.zeros(no, dtype=t.mat39),
+                goal=wp.zeros(nv, dtype=t.vec3),
+            )
+        g = model.gravity
+        # Contacts slower than two substeps of free fall do not bounce: resting
+        # vertices gain |g| h per substep and would otherwise chatter.
+        self.bounce_speed = 2.0 * math.sqrt(g[0] ** 2 + g[1] ** 2 + g[2] ** 2) * h
+        ground = model.ground
+        self._ground = (ground.height, ground.restitution, ground.friction) if ground else (0.0, 0.0, 0.0)
+
+        if self.device.is_cpu:
+            n = threads if threads is not None else (os.cpu_count() or 1)
+            self.shards = _split_shards(model, max(1, min(n, model.object_count)))
+        else:
+            self.shards = [(0, model.object_count)]
+        self._pool = ThreadPoolExecutor(len(self.shards) - 1) if len(self.shards) > 1 else None
+        self._launches: dict[tuple, list] = {}
+        self._graphs: dict[tuple, list] = {}
+        # Compile (or load from the kernel cache) now, before any thread launches.
+        wp.load_module(self.kernel.module, device=self.device)
+
+    def _shard_launches(self, state: State) -> list:
+        """Recorded launches of every shard, bound to ``state``'s arrays (cached)."""
+        key = (id(state.x), id(state.v), id(state.object_rotation))
+        launches = self._launches.get(key)
+        if launches is None:
+            m, d, s = self.model, self.diagnostics, self.model.scalar
+            launches = []
+            for first, count in self.shards:
+                inputs = [
+                    m.object_vertex_start, m.object_model, m.object_mass, m.object_beta, m.object_aqq_inv,
+                    m.object_aqq_inv_quad, m.object_quad_inv_size, m.object_mq_quad, m.vertex_rest,
+                    m.vertex_mass, m.vertex_pinned, types_for(s).vec3(*m.gravity),
+                    s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
+                    first, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed),
+                    state.x, state.v, state.object_rotation,
+                    d.centroid, d.rotation, d.transform, d.goal,
+                ]  # fmt: skip
+                launches.append(
+                    wp.launch(self.kernel, dim=count, inputs=inputs, device=self.device, record_cmd=True)
+                )
+            # Keep the state alive with its launches, so that its ids are not reused.
+            self._launches[key] = launches = [launches, state]
+        return launches[0]
+
+    def _run_shards(self, fn, items) -> None:
+        if self._pool is None:
+            fn(items[0])
+            return
+        futures = [self._pool.submit(fn, it) for it in items[1:]]
+        fn(items[0])
+        for fut in futures:
+            fut.result()
+
+    def step(self, state: State) -> None:
+        """Advances ``state`` by one substep of length ``dt``, in place."""
+        self._run_shards(lambda launch: launch.launch(), self._shard_launches(state))
+
+    def advance(self, state: State, substeps: int) -> None:
+        """Advances ``state`` by ``substeps`` substeps, in place.
+
+        The substeps of each shard are captured into a graph the first time a
+        (state, substeps) pair is seen, then replayed.
+        """
+        if substeps < 1:
+            return
+        key = (id(state.x), id(state.v), id(state.object_rotation), substeps)
+        graphs = self._graphs.get(key)
+        if graphs is None:
+            launches = self._shard_launches(state)
+            graphs = []
+            for launch in launches:
+                with wp.ScopedCapture(device=self.device) as capture:
+                    for _ in range(substeps):
+                        launch.launch()
+                graphs.append(capture.graph)
+            self._graphs[key] = graphs
+        self._run_shards(wp.capture_launch, graphs)
+
+    def close(self) -> None:
+        """Stops the solver's worker threads."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
