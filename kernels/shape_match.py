@@ -56,25 +56,6 @@ class StepFeatures:
 
 
 @functools.cache
-def quad_coords_func(scalar):
-    """Returns ``quad_coords(q: vec3, s: scalar) -> vec9``, q~ = [x, y, z, s x², s y², s z², s xy, s yz, s zx].
-
-    s = 1/L, L the object's size, keeps every entry in metres (see
-    ``Model.object_quad_inv_size``).
-    """
-    t = types_for(scalar)
-
-    @wp.func
-    def quad_coords(q: t.vec3, s: scalar) -> t.vec9:
-        x = q[0]
-        y = q[1]
-        z = q[2]
-        return t.vec9(x, y, z, s * x * x, s * y * y, s * z * z, s * x * y, s * y * z, s * z * x)
-
-    return quad_coords
-
-
-@functools.cache
 def ground_response_func(scalar):
     """Returns ``ground(x, v, height, restitution, friction, bounce_speed) -> (x, v)``.
 
@@ -119,8 +100,33 @@ def step_kernel(scalar, features: StepFeatures):
     vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
     f = features
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
-    quad_coords = quad_coords_func(scalar)
     ground = ground_response_func(scalar)
+
+    @wp.func
+    def squares(q: vec3, s: scalar) -> vec3:
+        return vec3(s * q[0] * q[0], s * q[1] * q[1], s * q[2] * q[2])
+
+    @wp.func
+    def cross_terms(q: vec3, s: scalar) -> vec3:
+        return vec3(s * q[0] * q[1], s * q[1] * q[2], s * q[2] * q[0])
+
+    @wp.func
+    def join39(a: mat33, b: mat33, c: mat33) -> mat39:
+        m = mat39(scalar(0.0))
+        for i in range(3):
+            for j in range(3):
+                m[i, j] = a[i, j]
+                m[i, j + 3] = b[i, j]
+                m[i, j + 6] = c[i, j]
+        return m
+
+    @wp.func
+    def block39(m: mat39, k: int) -> mat33:
+        a = mat33(scalar(0.0))
+        for i in range(3):
+            for j in range(3):
+                a[i, j] = m[i, 3 * k + j]
+        return a
 
     @wp.func
     def integrate(
@@ -186,6 +192,7 @@ def step_kernel(scalar, features: StepFeatures):
         object_rotation: wp.array(dtype=quat),
         # Diagnostics out:
         diag_centroid: wp.array(dtype=vec3),
+        diag_apq: wp.array(dtype=mat39),
         diag_rotation: wp.array(dtype=mat33),
         diag_transform: wp.array(dtype=mat39),
         diag_goal: wp.array(dtype=vec3),
@@ -203,14 +210,20 @@ def step_kernel(scalar, features: StepFeatures):
         r = x[start]
         sum_md = vec3(scalar(0.0))
         apq = mat33(scalar(0.0))
-        apq_quad = mat39(scalar(0.0))
+        # The quadratic sums as three 3x3 blocks (q, q², cross terms): Warp's
+        # built-in mat33 code is much faster than generic 3x9 matrices.
+        apq_sq = mat33(scalar(0.0))
+        apq_x = mat33(scalar(0.0))
         quad_s = scalar(0.0)
         if is_quad:
             quad_s = object_quad_inv_size[o]
             for i in range(start, end):
                 md = vertex_mass[i] * (x[i] - r)
+                q = vertex_rest[i]
                 sum_md += md
-                apq_quad += wp.outer(md, quad_coords(vertex_rest[i], quad_s))
+                apq += wp.outer(md, q)
+                apq_sq += wp.outer(md, squares(q, quad_s))
+                apq_x += wp.outer(md, cross_terms(q, quad_s))
         else:
             for i in range(start, end):
                 md = vertex_mass[i] * (x[i] - r)
@@ -218,12 +231,11 @@ def step_kernel(scalar, features: StepFeatures):
                 apq += wp.outer(md, vertex_rest[i])
         shift = sum_md / object_mass[o]
         c = r + shift
+        apq_quad = mat39(scalar(0.0))
         if is_quad:
             # Σ m q~ has non-zero quadratic entries: remove the centroid term.
-            apq_quad -= wp.outer(shift, object_mq_quad[o])
-            for a in range(3):
-                for b in range(3):
-                    apq[a, b] = apq_quad[a, b]
+            apq_quad = join39(apq, apq_sq, apq_x) - wp.outer(shift, object_mq_quad[o])
+            apq = block39(apq_quad, 0)
 
         # Goal map.
         R, q_rot = polar(apq, object_rotation[o])
@@ -239,40 +251,38 @@ def step_kernel(scalar, features: StepFeatures):
                 else:
                     A = R
                 T = beta * A + (scalar(1.0) - beta) * R
+        TL = T
+        TS = mat33(scalar(0.0))
+        TX = mat33(scalar(0.0))
         T_quad = mat39(scalar(0.0))
         if is_quad:
             A_quad = apq_quad * object_aqq_inv_quad[o]
-            L = mat33(scalar(0.0))
-            for a in range(3):
-                for b in range(3):
-                    L[a, b] = A_quad[a, b]
+            L = block39(A_quad, 0)
+            AS = block39(A_quad, 1)
+            AX = block39(A_quad, 2)
             det = wp.determinant(L)
             if det > scalar(DET_EPS):
-                s = scalar(1.0) / wp.pow(det, scalar(1.0 / 3.0))
-                for a in range(3):
-                    for b in range(3):
-                        A_quad[a, b] = L[a, b] * s
+                L = L * (scalar(1.0) / wp.pow(det, scalar(1.0 / 3.0)))
             else:
-                A_quad = mat39(scalar(0.0))
-                for a in range(3):
-                    for b in range(3):
-                        A_quad[a, b] = R[a, b]
-            T_quad = beta * A_quad
-            for a in range(3):
-                for b in range(3):
-                    T_quad[a, b] = T_quad[a, b] + (scalar(1.0) - beta) * R[a, b]
+                L = R
+                AS = mat33(scalar(0.0))
+                AX = mat33(scalar(0.0))
+            TL = beta * L + (scalar(1.0) - beta) * R
+            TS = beta * AS
+            TX = beta * AX
+            if wp.static(f.diagnostics):
+                T_quad = join39(TL, TS, TX)
 
         if wp.static(f.diagnostics):
             diag_centroid[o] = c
             diag_rotation[o] = R
             if is_quad:
+                diag_apq[o] = apq_quad
                 diag_transform[o] = T_quad
             else:
-                Tq = mat39(scalar(0.0))
-                for a in range(3):
-                    for b in range(3):
-                        Tq[a, b] = T[a, b]
-                diag_transform[o] = Tq
+                zero = mat33(scalar(0.0))
+                diag_apq[o] = join39(apq, zero, zero)
+                diag_transform[o] = join39(T, zero, zero)
 
         # Pass 2: goals and integration.
         ah = object_alpha[o] / h
@@ -280,15 +290,34 @@ def step_kernel(scalar, features: StepFeatures):
         hg = h * gravity
         if is_quad:
             for i in range(start, end):
+                q = vertex_rest[i]
+                gq = TL * q + TS * squares(q, quad_s) + TX * cross_terms(q, quad_s)
                 integrate(
-                    i, T_quad * quad_coords(vertex_rest[i], quad_s), c, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                    ground_friction, bounce_speed, x, v, diag_goal,
+                    i, gq, c, ah, keep, h, hg, vertex_pinned,
+                    ground_height, ground_restitution, ground_friction, bounce_speed, x, v, diag_goal,
                 )  # fmt: skip
         else:
             for i in range(start, end):
                 integrate(
-                    i, T * vertex_rest[i], c, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                    ground_friction, bounce_speed, x, v, diag_goal,
+                    i, T * vertex_rest[i], c, ah, keep, h, hg, vertex_pinned,
+                    ground_height, ground_restitution, ground_friction, bounce_speed, x, v, diag_goal,
                 )  # fmt: skip
 
     return shape_match_step
+
+
+def all_step_features(diagnostics: bool = False) -> list[StepFeatures]:
+    """Every production variant of the step kernel: each feature on and off, each polar method.
+
+    The iterative method is listed with its default iteration count; other
+    counts differ only in a loop bound.
+    """
+    out = []
+    for linear in (False, True):
+        for quadratic in (False, True):
+            for ground in (False, True):
+                for pins in (False, True):
+                    for polar in ("svd", "svd64", "iterative"):
+                        iters = StepFeatures.polar_iterations if polar == "iterative" else 0
+                        out.append(StepFeatures(linear, quadratic, ground, pins, polar, iters, diagnostics))
+    return out

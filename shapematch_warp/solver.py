@@ -39,6 +39,8 @@ class Diagnostics:
 
     Attributes:
         centroid: centre of mass [m], shape [O], vec3.
+        apq: A_pq = Σ m (x - c) qᵀ [kg m²] (3x3 block), or for quadratic
+            objects Ã_pq = Σ m (x - c) q~ᵀ (3x9; q~ as in ``Model.object_quad_inv_size``), shape [O], 3x9.
         rotation: polar rotation R of A_pq, shape [O], mat33.
         transform: goal map T (3x9: linear block first; zero quadratic block
             for rigid and linear objects), shape [O].
@@ -46,6 +48,7 @@ class Diagnostics:
     """
 
     centroid: wp.array
+    apq: wp.array
     rotation: wp.array
     transform: wp.array
     goal: wp.array
@@ -125,6 +128,7 @@ class Solver:
             no = model.object_count if diagnostics else 1
             self.diagnostics = Diagnostics(
                 centroid=wp.zeros(no, dtype=t.vec3),
+                apq=wp.zeros(no, dtype=t.mat39),
                 rotation=wp.zeros(no, dtype=t.mat33),
                 transform=wp.zeros(no, dtype=t.mat39),
                 goal=wp.zeros(nv, dtype=t.vec3),
@@ -162,7 +166,7 @@ class Solver:
                     s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
                     first, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed),
                     state.x, state.v, state.object_rotation,
-                    d.centroid, d.rotation, d.transform, d.goal,
+                    d.centroid, d.apq, d.rotation, d.transform, d.goal,
                 ]  # fmt: skip
                 launches.append(
                     wp.launch(self.kernel, dim=count, inputs=inputs, device=self.device, record_cmd=True)

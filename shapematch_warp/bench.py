@@ -1,0 +1,243 @@
+"""Throughput benchmark: vertex-steps per second of the solver, against baselines.
+
+Run as ``shapematch bench`` or ``python tools/bench.py``. Every row is
+measured in one process against two baselines run alternately with it
+(machines here are noisy, so ratios are the figures to compare):
+
+- ``numpy``: the same substep as vectorised NumPy (objects of equal size
+  stacked into [objects, vertices, 3] arrays, batched SVD), float32;
+- ``stream``: a Warp kernel that only streams the per-vertex arrays a
+  substep must touch (the memory floor), sharded over the same threads.
+
+A row's throughput is the best of several repetitions of one frame
+(``substeps`` substeps), in vertex-steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .builder import Material, ModelBuilder, quad_coords
+from .kernels.stream import stream_kernel
+from .meshes import make_primitive
+from .solver import Solver
+
+
+@dataclass
+class Row:
+    """One benchmark configuration and its measured throughputs [vertex-steps/s]."""
+
+    name: str
+    objects: int
+    vertices_per_object: int
+    model: str
+    solver: float = math.nan
+    stream: float = math.nan
+    numpy: float = math.nan
+
+
+def build_icospheres(count: int, subdivisions: int, model: str, ground: bool = True, precision="float32"):
+    """``count`` icospheres in a grid above the ground, one model for all."""
+    mesh = make_primitive("icosphere", subdivisions=subdivisions, radius=0.5)
+    b = ModelBuilder()
+    if ground:
+        b.set_ground(0.0, 0.4, 0.5)
+    side = math.ceil(math.sqrt(count))
+    mat = Material(model=model, stiffness=1.0e4, beta=0.5, damping=1.0)
+    for k in range(count):
+        b.add_object(mesh.vertices, mesh.faces, mat, position=(1.2 * (k % side), 1.2 * (k // side), 2.0))
+    return b.finalize(device=wp.get_device(), precision=precision)
+
+
+class NumpyStep:
+    """The substep in vectorised NumPy (float32) for objects of equal vertex count."""
+
+    def __init__(self, model, dt: float, model_name: str, stiffness: float, damping: float, beta: float):
+        n_obj = model.object_count
+        self.x = model.initial_positions.reshape(n_obj, -1, 3).astype(np.float32)
+        self.v = model.initial_velocities.reshape(n_obj, -1, 3).astype(np.float32)
+        q = model.vertex_rest.numpy().reshape(n_obj, -1, 3).astype(np.float64)
+        m = model.vertex_mass.numpy().reshape(n_obj, -1).astype(np.float64)
+        self.m = m.astype(np.float32)[..., None]
+        self.M = m.sum(axis=1).astype(np.float32)[:, None, None]
+        self.q = q.astype(np.float32)
+        self.model_name = model_name
+        self.h = np.float32(dt)
+        self.alpha = np.float32(min(1.0, stiffness * dt * dt))
+        self.keep = np.float32(math.exp(-damping * dt))
+        self.beta = np.float32(beta)
+        self.g = np.asarray(model.gravity, np.float32)
+        aqq = np.einsum("oi,oij,oik->ojk", m, q, q)
+        self.aqq_inv = np.linalg.inv(aqq).astype(np.float32)
+        if model_name == "quadratic":
+            inv_size = model.object_quad_inv_size.numpy()[0]
+            qt = np.stack([quad_coords(qo, inv_size) for qo in q])
+            aqq9 = np.einsum("oi,oij,oik->ojk", m, qt, qt)
+            self.aqq9_inv = np.linalg.pinv(aqq9).astype(np.float32)
+            self.qt = qt.astype(np.float32)
+
+    def step(self):
+        x, v, m = self.x, self.v, self.m
+        c = (m * x).sum(axis=1, keepdims=True) / self.M
+        p = x - c
+        basis = self.qt if self.model_name == "quadratic" else self.q
+        apq = np.einsum("oij,oik->ojk", m * p, basis)
+        u, _, vt = np.linalg.svd(apq[:, :, :3])
+        d = np.sign(np.linalg.det(u @ vt))
+        u[:, :, 2] *= d[:, None]
+        r = u @ vt
+        if self.model_name == "rigid":
+            t = r
+        elif self.model_name == "linear":
+            a = apq @ self.aqq_inv
+            det = np.linalg.det(a)
+            ok = det > 1e-2
+            a = np.where(ok[:, None, None], a / np.cbrt(np.where(ok, det, 1.0))[:, None, None], r)
+            t = self.beta * a + (1 - self.beta) * r
+        else:
+            a = apq @ self.aqq9_inv
+            lin = a[:, :, :3]
+            det = np.linalg.det(lin)
+            ok = det > 1e-2
+            a[:, :, :3] = np.where(ok[:, None, None], lin / np.cbrt(np.where(ok, det, 1.0))[:, None, None], r)
+            a[:, :, 3:] *= ok[:, None, None]
+            t = self.beta * a
+            t[:, :, :3] += (1 - self.beta) * r
+        goal = np.einsum("ojk,oik->oij", t, basis) + c
+        v *= self.keep
+        v += (self.alpha / self.h) * (goal - x) + self.h * self.g
+        x += self.h * v
+        below = x[..., 2] < 0.0
+        x[..., 2] = np.where(below, 0.0, x[..., 2])
+        v[..., 2] = np.where(below & (v[..., 2] < 0), -0.4 * v[..., 2], v[..., 2])
+
+
+def _best_rate(fn, vertex_steps: int, repeats: int) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return vertex_steps / best
+
+
+def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str, threads: int | None) -> Row:
+    """Fills ``row``'s throughputs, the solver and its baselines alternately."""
+    subdiv = {42: 1, 162: 2, 642: 3}[row.vertices_per_object]
+    model = build_icospheres(row.objects, subdiv, row.model)
+    dt = 1.0 / (60 * substeps)
+    solver = Solver(model, dt, polar=polar, threads=threads)
+    state = model.state()
+    stream = stream_kernel(model.scalar)
+    starts = model.host_object_vertex_start
+    stream_launches = [
+        wp.launch(
+            stream,
+            dim=int(starts[first + count] - starts[first]),
+            inputs=[
+                model.vertex_rest,
+                model.vertex_mass,
+                int(starts[first]),
+                model.scalar(dt),
+                state.x,
+                state.v,
+            ],
+            record_cmd=True,
+        )
+        for first, count in solver.shards
+    ]
+    stream_graphs = []
+    for launch in stream_launches:
+        with wp.ScopedCapture() as cap:
+            for _ in range(substeps):
+                launch.launch()
+        stream_graphs.append(cap.graph)
+
+    def run_solver():
+        solver.advance(state, substeps)
+
+    def run_stream():
+        solver._run_shards(wp.capture_launch, stream_graphs)
+
+    run_solver()
+    run_stream()
+    vs = model.vertex_count * substeps
+    solver_rates, stream_rates = [], []
+    for _ in range(3):  # alternate, so that both see the same machine load
+        state.assign(model.state())
+        solver_rates.append(_best_rate(run_solver, vs, repeats))
+        stream_rates.append(_best_rate(run_stream, vs, repeats))
+    row.solver, row.stream = max(solver_rates), max(stream_rates)
+    if with_numpy:
+        ref = NumpyStep(model, dt, row.model, 1.0e4, 1.0, 0.5)
+
+        def run_numpy():
+            for _ in range(substeps):
+                ref.step()
+
+        row.numpy = _best_rate(run_numpy, vs, max(1, repeats // 2))
+    solver.close()
+    return row
+
+
+def format_table(rows: list[Row]) -> str:
+    """Markdown table of the rows."""
+    lines = [
+        "| case | objects x vertices | model | solver [M vertex-steps/s] | stream floor [M/s] "
+        "| solver/stream | numpy [M/s] | solver/numpy |",
+        "|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.name} | {r.objects} x {r.vertices_per_object} | {r.model} | {r.solver / 1e6:.1f} "
+            f"| {r.stream / 1e6:.1f} | {r.solver / r.stream:.2f} | {r.numpy / 1e6:.2f} "
+            f"| {r.solver / r.numpy:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the benchmark and prints a Markdown table."""
+    p = argparse.ArgumentParser(prog="shapematch bench", description=__doc__.split("\n")[0])
+    p.add_argument("--device", default=None, help="Warp device (default: Warp's default)")
+    p.add_argument("--objects", type=int, default=None, help="override the object count of every row")
+    p.add_argument("--substeps", type=int, default=8, help="substeps per measured frame")
+    p.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (best is kept)")
+    p.add_argument("--polar", default="svd64", choices=["svd", "svd64", "iterative"])
+    p.add_argument("--threads", type=int, default=None, help="CPU shards (default: CPU count)")
+    p.add_argument("--no-numpy", action="store_true", help="skip the NumPy baseline (slow)")
+    p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
+    args = p.parse_args(argv)
+    wp.config.quiet = True
+    if args.device:
+        wp.set_device(args.device)
+    big, small = (1000, 10000) if not args.quick else (20, 50)
+    if args.objects:
+        big = small = args.objects
+    rows = [Row("large objects", big, 642, model) for model in ("rigid", "linear", "quadratic")] + [
+        Row("many small objects", small, 42, model) for model in ("rigid", "linear", "quadratic")
+    ]
+    print(
+        f"device {wp.get_device()}, polar {args.polar}, {args.substeps} substeps per frame, "
+        f"threads {args.threads or 'auto'}",
+        file=sys.stderr,
+    )
+    for r in rows:
+        measure(r, args.substeps, args.repeats, not args.no_numpy, args.polar, args.threads)
+        print(
+            f"  {r.name}: {r.objects} x {r.vertices_per_object} {r.model}: {r.solver / 1e6:.1f} M/s",
+            file=sys.stderr,
+        )
+    print(format_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
