@@ -1,20 +1,30 @@
 """The fused shape-matching substep: one thread per object.
 
 One launch advances every object of a batch (or of a shard of it) by one
-substep of length h (Müller et al. 2005, eq. 9-10, with damping):
+substep of length h (Müller et al. 2005, eq. 9-10, with damping). Each
+object is matched as one or more *groups* (an object without clusters is
+one group; clusters are overlapping groups, §4.4):
 
-1. one pass over the object's vertices sums the mass-weighted offsets from a
-   reference vertex r = x[first]: the centroid c and A_pq (and the quadratic
+1. per group, one pass over its vertices sums the mass-weighted offsets
+   from a reference vertex r: the centroid c and A_pq (and the quadratic
    Ã_pq) come out of that single pass, because Σ m q = 0;
-2. the polar rotation R of A_pq and the goal map T (rigid: R; linear:
-   β A + (1-β) R; quadratic: β Ã + (1-β) [R 0 0]);
-3. a second pass: goals g = T q + c, ``v <- keep v + alpha (g - x)/h + h gravity``,
-   ``x <- x + h v``, then the ground response and pinned vertices.
+2. per group, the polar rotation R of A_pq and the goal map T (rigid: R;
+   linear: β A + (1-β) R; quadratic: β Ã + (1-β) [R 0 0]), and the
+   plastic update of the group's rest shape (§4.5) where a scene uses it;
+3. per vertex: the goal g (T q + c, or the mean over the vertex's groups),
+   ``v <- keep v + alpha (g - x)/h + h gravity``, ``x <- x + h v``, then
+   the ground response and pinned vertices.
 
-The object's vertices stay in cache between the two passes, which is why
-the stages are fused. Features a scene does not use (linear or quadratic
-objects, ground, pins, diagnostics) are compiled out with ``wp.static``:
-:func:`step_kernel` builds and caches one kernel per feature set.
+Every group is matched against the positions at the start of the substep
+(all goals of a clustered object are computed before any of its vertices
+moves). An object's vertices stay in cache between the passes, which is
+why the stages are fused. Features a scene does not use (linear or
+quadratic objects, clusters, plasticity, ground, pins, diagnostics) are
+compiled out with ``wp.static``: :func:`step_kernel` builds and caches one
+kernel per feature set.
+
+Quadratic coordinates are q~ = [x, y, z, s x², s y², s z², s xy, s yz, s zx]
+with s = 1/L, L the group's rest size, so that every entry is in metres.
 """
 
 import functools
@@ -22,6 +32,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
+from .contact import ground_response_func
 from .polar import polar_rotation_func
 from .types import MODEL_LINEAR, MODEL_QUADRATIC, types_for
 
@@ -42,7 +53,9 @@ class StepFeatures:
         pins: the batch has pinned vertices.
         polar: polar decomposition method (see :mod:`polar`).
         polar_iterations: iterations of the ``"iterative"`` method.
-        diagnostics: write per-object centroid, rotation, goal map and
+        clusters: some object is matched as several overlapping groups.
+        plasticity: some object is plastic.
+        diagnostics: write per-group centroid, A_pq, rotation, goal map and
             per-vertex goals (for tests and tools; off in production).
     """
 
@@ -52,55 +65,22 @@ class StepFeatures:
     pins: bool = False
     polar: str = "svd64"
     polar_iterations: int = 4
+    clusters: bool = False
+    plasticity: bool = False
     diagnostics: bool = False
 
 
 @functools.cache
-def ground_response_func(scalar):
-    """Returns ``ground(x, v, height, restitution, friction, bounce_speed) -> (x, v)``.
+def quadratic_funcs(scalar):
+    """Warp functions on the quadratic coordinates of one precision.
 
-    A vertex below the plane z = height is put back on it (a position
-    projection, so nothing sinks whatever the step). If it moves into the
-    plane, its normal velocity is reflected with the restitution (zero when
-    slower than ``bounce_speed``, so resting contact does not chatter), and
-    its tangential velocity loses friction times the normal velocity change
-    (Coulomb), stopping at zero rather than reversing.
-    """
-    vec3 = types_for(scalar).vec3
-
-    @wp.func
-    def ground(x: vec3, v: vec3, height: scalar, restitution: scalar, friction: scalar, bounce_speed: scalar):
-        xo = x
-        vo = v
-        if x[2] < height:
-            xo = vec3(x[0], x[1], height)
-            vz = v[2]
-            if vz < scalar(0.0):
-                e = wp.where(-vz > bounce_speed, restitution, scalar(0.0))
-                dv = -(scalar(1.0) + e) * vz
-                vt = wp.sqrt(v[0] * v[0] + v[1] * v[1])
-                keep_t = scalar(0.0)
-                if vt > scalar(0.0):
-                    keep_t = wp.max(scalar(0.0), scalar(1.0) - friction * dv / vt)
-                vo = vec3(v[0] * keep_t, v[1] * keep_t, -e * vz)
-        return xo, vo
-
-    return ground
-
-
-@functools.cache
-def step_kernel(scalar, features: StepFeatures):
-    """Returns the fused substep kernel for one precision and feature set.
-
-    Launch it with ``dim`` = number of objects of the shard and
-    ``object_offset`` = its first object; it updates ``x``, ``v`` and
-    ``object_rotation`` in place (each thread owns its object's vertices).
+    Returns (squares, cross_terms, join39, block39, quad_lift):
+    ``squares(q, s)`` = s (x², y², z²); ``cross_terms(q, s)`` = s (xy, yz, zx);
+    ``join39(a, b, c)`` the 3x9 matrix [a b c]; ``block39(m, k)`` its k-th 3x3
+    block; ``quad_lift(S)`` the 9x9 matrix K with q~(S q) = K q~(q).
     """
     t = types_for(scalar)
-    vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
-    f = features
-    polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
-    ground = ground_response_func(scalar)
+    vec3, mat33, mat39, mat99 = t.vec3, t.mat33, t.mat39, t.mat99
 
     @wp.func
     def squares(q: vec3, s: scalar) -> vec3:
@@ -129,10 +109,176 @@ def step_kernel(scalar, features: StepFeatures):
         return a
 
     @wp.func
+    def quad_lift(S: mat33) -> mat99:
+        # Row u of q~(S q) as a combination of q~(q): for a product of
+        # coordinates a, b of S q, (S_a · q)(S_b · q) = Σ_jk S_aj S_bk q_j q_k.
+        K = mat99(scalar(0.0))
+        for a in range(3):
+            for j in range(3):
+                K[a, j] = S[a, j]
+        for u in range(6):
+            a = u % 3  # squares: (0,0) (1,1) (2,2); cross: (0,1) (1,2) (2,0)
+            b = a
+            if u >= 3:
+                b = (a + 1) % 3
+            for j in range(3):
+                K[3 + u, 3 + j] = S[a, j] * S[b, j]
+                k = (j + 1) % 3
+                K[3 + u, 6 + j] = S[a, j] * S[b, k] + S[a, k] * S[b, j]
+        return K
+
+    return squares, cross_terms, join39, block39, quad_lift
+
+
+@functools.cache
+def step_kernel(scalar, features: StepFeatures):
+    """Returns the fused substep kernel for one precision and feature set.
+
+    Launch it with ``dim`` = number of objects of the shard and
+    ``object_offset`` = its first object; it updates the state in place
+    (each thread owns its object's vertices and groups).
+    """
+    t = types_for(scalar)
+    vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
+    f = features
+    polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
+    ground = ground_response_func(scalar)
+    squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
+
+    @wp.func
+    def accumulate(
+        md: vec3, q: vec3, s: scalar, is_quad: bool, sum_md: vec3, apq: mat33, apq_sq: mat33, apq_x: mat33
+    ):
+        sum_md += md
+        apq += wp.outer(md, q)
+        if wp.static(f.quadratic):
+            if is_quad:
+                # The quadratic sums as three 3x3 blocks: Warp's built-in
+                # mat33 code is much faster than generic 3x9 matrices.
+                apq_sq += wp.outer(md, squares(q, s))
+                apq_x += wp.outer(md, cross_terms(q, s))
+        return sum_md, apq, apq_sq, apq_x
+
+    @wp.func
+    def goal_offset(q: vec3, s: scalar, is_quad: bool, TL: mat33, TS: mat33, TX: mat33) -> vec3:
+        gq = TL * q
+        if wp.static(f.quadratic):
+            if is_quad:
+                gq += TS * squares(q, s) + TX * cross_terms(q, s)
+        return gq
+
+    @wp.func
+    def match_group(
+        g: int,
+        model: int,
+        is_quad: bool,
+        beta: scalar,
+        h: scalar,
+        plastic: vec3,
+        mass: scalar,
+        sum_md: vec3,
+        apq: mat33,
+        apq_sq: mat33,
+        apq_x: mat33,
+        Sp: mat33,
+        group_aqq_inv: wp.array(dtype=mat33),
+        group_aqq_inv_quad: wp.array(dtype=mat99),
+        group_mq_quad: wp.array(dtype=vec9),
+        group_rotation: wp.array(dtype=quat),
+        group_plastic: wp.array(dtype=mat33),
+        diag_apq: wp.array(dtype=mat39),
+        diag_rotation: wp.array(dtype=mat33),
+        diag_transform: wp.array(dtype=mat39),
+    ):
+        # The goal map of group g from its sums (taken with the plastic rest
+        # offsets): returns the centroid shift from the reference vertex and
+        # the blocks TL, TS, TX of T.
+        shift = sum_md / mass
+        apq_quad = mat39(scalar(0.0))
+        if wp.static(f.quadratic):
+            if is_quad:
+                mq = group_mq_quad[g]
+                if wp.static(f.plasticity):
+                    mq = quad_lift(Sp) * mq
+                # Σ m q~ has non-zero quadratic entries: remove the centroid term.
+                apq_quad = join39(apq, apq_sq, apq_x) - wp.outer(shift, mq)
+                apq = block39(apq_quad, 0)
+
+        R, q_rot = polar(apq, group_rotation[g])
+        group_rotation[g] = q_rot
+
+        # The plastic rest shape S_p q has A_qq = S_p A_qq0 S_pᵀ.
+        aqq_inv = group_aqq_inv[g]
+        Sp_inv = mat33(scalar(0.0))
+        if wp.static(f.plasticity):
+            Sp_inv = wp.inverse(Sp)
+            aqq_inv = wp.transpose(Sp_inv) * aqq_inv * Sp_inv
+
+        TL = R
+        TS = mat33(scalar(0.0))
+        TX = mat33(scalar(0.0))
+        if wp.static(f.linear):
+            if model == MODEL_LINEAR:
+                A = apq * aqq_inv
+                det = wp.determinant(A)
+                if det > scalar(DET_EPS):
+                    A = A * (scalar(1.0) / wp.pow(det, scalar(1.0 / 3.0)))
+                else:
+                    A = R
+                TL = beta * A + (scalar(1.0) - beta) * R
+        if wp.static(f.quadratic):
+            if is_quad:
+                aqq_inv_quad = group_aqq_inv_quad[g]
+                if wp.static(f.plasticity):
+                    K_inv = quad_lift(Sp_inv)
+                    aqq_inv_quad = wp.transpose(K_inv) * aqq_inv_quad * K_inv
+                A_quad = apq_quad * aqq_inv_quad
+                L = block39(A_quad, 0)
+                AS = block39(A_quad, 1)
+                AX = block39(A_quad, 2)
+                det = wp.determinant(L)
+                if det > scalar(DET_EPS):
+                    L = L * (scalar(1.0) / wp.pow(det, scalar(1.0 / 3.0)))
+                else:
+                    L = R
+                    AS = mat33(scalar(0.0))
+                    AX = mat33(scalar(0.0))
+                TL = beta * L + (scalar(1.0) - beta) * R
+                TS = beta * AS
+                TX = beta * AX
+
+        if wp.static(f.plasticity):
+            # Müller 2005 §4.5 with A = R S of the (unnormalised) linear fit;
+            # creep [1/s] times h keeps the flow rate time-step independent.
+            yield_ = plastic[0]
+            creep = plastic[1]
+            max_ = plastic[2]
+            if creep > scalar(0.0):
+                I = wp.identity(3, dtype=scalar)
+                S = wp.transpose(R) * (apq * aqq_inv)
+                S = scalar(0.5) * (S + wp.transpose(S))
+                if wp.ddot(S - I, S - I) > yield_ * yield_:
+                    Sp_new = (I + (h * creep) * (S - I)) * Sp
+                    dev = wp.sqrt(wp.ddot(Sp_new - I, Sp_new - I))
+                    if dev > max_:
+                        Sp_new = I + (max_ / dev) * (Sp_new - I)
+                    det_p = wp.determinant(Sp_new)
+                    if det_p > scalar(DET_EPS):
+                        group_plastic[g] = Sp_new * (scalar(1.0) / wp.pow(det_p, scalar(1.0 / 3.0)))
+
+        if wp.static(f.diagnostics):
+            diag_rotation[g] = R
+            if is_quad:
+                diag_apq[g] = apq_quad
+            else:
+                diag_apq[g] = join39(apq, mat33(scalar(0.0)), mat33(scalar(0.0)))
+            diag_transform[g] = join39(TL, TS, TX)
+        return shift, TL, TS, TX
+
+    @wp.func
     def integrate(
         i: int,
-        gq: vec3,
-        c: vec3,
+        d: vec3,
         ah: scalar,
         keep: scalar,
         h: scalar,
@@ -146,16 +292,15 @@ def step_kernel(scalar, features: StepFeatures):
         v: wp.array(dtype=vec3),
         diag_goal: wp.array(dtype=vec3),
     ):
+        # Moves vertex i towards its goal x[i] + d.
+        xi = x[i]
         if wp.static(f.diagnostics):
-            diag_goal[i] = gq + c
+            diag_goal[i] = xi + d
         if wp.static(f.pins):
             if vertex_pinned[i] != wp.uint8(0):
                 v[i] = vec3(scalar(0.0))
                 return
-        xi = x[i]
-        # (c - x) + T q rather than (T q + c) - x: c and x are both far from
-        # the origin, their difference is exact, T q is small.
-        vi = keep * v[i] + ah * ((c - xi) + gq) + hg
+        vi = keep * v[i] + ah * d + hg
         xn = xi + h * vi
         if wp.static(f.ground):
             xn, vi = ground(xn, vi, ground_height, ground_restitution, ground_friction, bounce_speed)
@@ -166,16 +311,22 @@ def step_kernel(scalar, features: StepFeatures):
     def shape_match_step(
         # Model:
         object_vertex_start: wp.array(dtype=wp.int32),
+        object_group_start: wp.array(dtype=wp.int32),
         object_model: wp.array(dtype=wp.int32),
-        object_mass: wp.array(dtype=scalar),
         object_beta: wp.array(dtype=scalar),
-        object_aqq_inv: wp.array(dtype=mat33),
-        object_aqq_inv_quad: wp.array(dtype=mat99),
-        object_quad_inv_size: wp.array(dtype=scalar),
-        object_mq_quad: wp.array(dtype=vec9),
+        object_plastic: wp.array(dtype=vec3),
+        group_member_start: wp.array(dtype=wp.int32),
+        group_members: wp.array(dtype=wp.int32),
+        group_rest_center: wp.array(dtype=vec3),
+        group_mass: wp.array(dtype=scalar),
+        group_aqq_inv: wp.array(dtype=mat33),
+        group_aqq_inv_quad: wp.array(dtype=mat99),
+        group_quad_inv_size: wp.array(dtype=scalar),
+        group_mq_quad: wp.array(dtype=vec9),
         vertex_rest: wp.array(dtype=vec3),
         vertex_mass: wp.array(dtype=scalar),
         vertex_pinned: wp.array(dtype=wp.uint8),
+        vertex_inv_group_count: wp.array(dtype=scalar),
         gravity: vec3,
         ground_height: scalar,
         ground_restitution: scalar,
@@ -189,7 +340,10 @@ def step_kernel(scalar, features: StepFeatures):
         # State in/out:
         x: wp.array(dtype=vec3),
         v: wp.array(dtype=vec3),
-        object_rotation: wp.array(dtype=quat),
+        group_rotation: wp.array(dtype=quat),
+        group_plastic: wp.array(dtype=mat33),
+        # Scratch:
+        vertex_goal_sum: wp.array(dtype=vec3),
         # Diagnostics out:
         diag_centroid: wp.array(dtype=vec3),
         diag_apq: wp.array(dtype=mat39),
@@ -200,108 +354,111 @@ def step_kernel(scalar, features: StepFeatures):
         o = wp.tid() + object_offset
         start = object_vertex_start[o]
         end = object_vertex_start[o + 1]
+        g0 = object_group_start[o]
+        g1 = object_group_start[o + 1]
         model = object_model[o]
+        beta = object_beta[o]
         is_quad = False
         if wp.static(f.quadratic):
             is_quad = model == MODEL_QUADRATIC
-
-        # Pass 1: Σ m (x - r) and Σ m (x - r) qᵀ (or q~ᵀ) relative to the first
-        # vertex, so float32 keeps its digits far from the origin.
-        r = x[start]
-        sum_md = vec3(scalar(0.0))
-        apq = mat33(scalar(0.0))
-        # The quadratic sums as three 3x3 blocks (q, q², cross terms): Warp's
-        # built-in mat33 code is much faster than generic 3x9 matrices.
-        apq_sq = mat33(scalar(0.0))
-        apq_x = mat33(scalar(0.0))
-        quad_s = scalar(0.0)
-        if is_quad:
-            quad_s = object_quad_inv_size[o]
-            for i in range(start, end):
-                md = vertex_mass[i] * (x[i] - r)
-                q = vertex_rest[i]
-                sum_md += md
-                apq += wp.outer(md, q)
-                apq_sq += wp.outer(md, squares(q, quad_s))
-                apq_x += wp.outer(md, cross_terms(q, quad_s))
-        else:
-            for i in range(start, end):
-                md = vertex_mass[i] * (x[i] - r)
-                sum_md += md
-                apq += wp.outer(md, vertex_rest[i])
-        shift = sum_md / object_mass[o]
-        c = r + shift
-        apq_quad = mat39(scalar(0.0))
-        if is_quad:
-            # Σ m q~ has non-zero quadratic entries: remove the centroid term.
-            apq_quad = join39(apq, apq_sq, apq_x) - wp.outer(shift, object_mq_quad[o])
-            apq = block39(apq_quad, 0)
-
-        # Goal map.
-        R, q_rot = polar(apq, object_rotation[o])
-        object_rotation[o] = q_rot
-        T = R
-        beta = object_beta[o]
-        if wp.static(f.linear):
-            if model == MODEL_LINEAR:
-                A = apq * object_aqq_inv[o]
-                det = wp.determinant(A)
-                if det > scalar(DET_EPS):
-                    A = A * (scalar(1.0) / wp.pow(det, scalar(1.0 / 3.0)))
-                else:
-                    A = R
-                T = beta * A + (scalar(1.0) - beta) * R
-        TL = T
-        TS = mat33(scalar(0.0))
-        TX = mat33(scalar(0.0))
-        T_quad = mat39(scalar(0.0))
-        if is_quad:
-            A_quad = apq_quad * object_aqq_inv_quad[o]
-            L = block39(A_quad, 0)
-            AS = block39(A_quad, 1)
-            AX = block39(A_quad, 2)
-            det = wp.determinant(L)
-            if det > scalar(DET_EPS):
-                L = L * (scalar(1.0) / wp.pow(det, scalar(1.0 / 3.0)))
-            else:
-                L = R
-                AS = mat33(scalar(0.0))
-                AX = mat33(scalar(0.0))
-            TL = beta * L + (scalar(1.0) - beta) * R
-            TS = beta * AS
-            TX = beta * AX
-            if wp.static(f.diagnostics):
-                T_quad = join39(TL, TS, TX)
-
-        if wp.static(f.diagnostics):
-            diag_centroid[o] = c
-            diag_rotation[o] = R
-            if is_quad:
-                diag_apq[o] = apq_quad
-                diag_transform[o] = T_quad
-            else:
-                zero = mat33(scalar(0.0))
-                diag_apq[o] = join39(apq, zero, zero)
-                diag_transform[o] = join39(T, zero, zero)
-
-        # Pass 2: goals and integration.
+        plastic = vec3(scalar(0.0))
+        if wp.static(f.plasticity):
+            plastic = object_plastic[o]
         ah = object_alpha[o] / h
         keep = object_keep[o]
         hg = h * gravity
-        if is_quad:
+        Sp = wp.identity(3, dtype=scalar)
+
+        single = True
+        if wp.static(f.clusters):
+            single = g1 - g0 == 1
+        if single:
+            # One group over the object's contiguous vertices. Sums are taken
+            # relative to the first vertex, so float32 keeps its digits far
+            # from the origin.
+            g = g0
+            if wp.static(f.plasticity):
+                Sp = group_plastic[g]
+            s = group_quad_inv_size[g]
+            r = x[start]
+            sum_md = vec3(scalar(0.0))
+            apq = mat33(scalar(0.0))
+            apq_sq = mat33(scalar(0.0))
+            apq_x = mat33(scalar(0.0))
             for i in range(start, end):
                 q = vertex_rest[i]
-                gq = TL * q + TS * squares(q, quad_s) + TX * cross_terms(q, quad_s)
-                integrate(
-                    i, gq, c, ah, keep, h, hg, vertex_pinned,
-                    ground_height, ground_restitution, ground_friction, bounce_speed, x, v, diag_goal,
-                )  # fmt: skip
-        else:
+                if wp.static(f.plasticity):
+                    q = Sp * q
+                sum_md, apq, apq_sq, apq_x = accumulate(
+                    vertex_mass[i] * (x[i] - r), q, s, is_quad, sum_md, apq, apq_sq, apq_x
+                )
+            shift, TL, TS, TX = match_group(
+                g, model, is_quad, beta, h, plastic, group_mass[g], sum_md, apq, apq_sq, apq_x, Sp,
+                group_aqq_inv, group_aqq_inv_quad, group_mq_quad, group_rotation, group_plastic,
+                diag_apq, diag_rotation, diag_transform,
+            )  # fmt: skip
+            c = r + shift
+            if wp.static(f.diagnostics):
+                diag_centroid[g] = c
             for i in range(start, end):
+                q = vertex_rest[i]
+                if wp.static(f.plasticity):
+                    q = Sp * q
+                # (c - x) + T q rather than (T q + c) - x: c and x are both
+                # far from the origin, their difference is exact, T q small.
+                d = (c - x[i]) + goal_offset(q, s, is_quad, TL, TS, TX)
                 integrate(
-                    i, T * vertex_rest[i], c, ah, keep, h, hg, vertex_pinned,
-                    ground_height, ground_restitution, ground_friction, bounce_speed, x, v, diag_goal,
+                    i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
+                    ground_friction, bounce_speed, x, v, diag_goal,
                 )  # fmt: skip
+        if wp.static(f.clusters):
+            if not single:
+                # Every group matches the positions at the start of the
+                # substep; each vertex collects its groups' goal offsets and
+                # moves only once all are in.
+                for g in range(g0, g1):
+                    if wp.static(f.plasticity):
+                        Sp = group_plastic[g]
+                    s = group_quad_inv_size[g]
+                    m0 = group_member_start[g]
+                    m1 = group_member_start[g + 1]
+                    qc = group_rest_center[g]
+                    r = x[group_members[m0]]
+                    sum_md = vec3(scalar(0.0))
+                    apq = mat33(scalar(0.0))
+                    apq_sq = mat33(scalar(0.0))
+                    apq_x = mat33(scalar(0.0))
+                    for k in range(m0, m1):
+                        i = group_members[k]
+                        q = vertex_rest[i] - qc
+                        if wp.static(f.plasticity):
+                            q = Sp * q
+                        sum_md, apq, apq_sq, apq_x = accumulate(
+                            vertex_mass[i] * (x[i] - r), q, s, is_quad, sum_md, apq, apq_sq, apq_x
+                        )
+                    shift, TL, TS, TX = match_group(
+                        g, model, is_quad, beta, h, plastic, group_mass[g], sum_md, apq, apq_sq, apq_x, Sp,
+                        group_aqq_inv, group_aqq_inv_quad, group_mq_quad, group_rotation, group_plastic,
+                        diag_apq, diag_rotation, diag_transform,
+                    )  # fmt: skip
+                    c = r + shift
+                    if wp.static(f.diagnostics):
+                        diag_centroid[g] = c
+                    for k in range(m0, m1):
+                        i = group_members[k]
+                        q = vertex_rest[i] - qc
+                        if wp.static(f.plasticity):
+                            q = Sp * q
+                        vertex_goal_sum[i] += (c - x[i]) + goal_offset(q, s, is_quad, TL, TS, TX)
+                for i in range(start, end):
+                    # The mean of the groups' goals keeps the effective alpha
+                    # <= 1 (a sum would not).
+                    d = vertex_goal_sum[i] * vertex_inv_group_count[i]
+                    vertex_goal_sum[i] = vec3(scalar(0.0))
+                    integrate(
+                        i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
+                        ground_friction, bounce_speed, x, v, diag_goal,
+                    )  # fmt: skip
 
     return shape_match_step
 
@@ -317,7 +474,14 @@ def all_step_features(diagnostics: bool = False) -> list[StepFeatures]:
         for quadratic in (False, True):
             for ground in (False, True):
                 for pins in (False, True):
-                    for polar in ("svd", "svd64", "iterative"):
-                        iters = StepFeatures.polar_iterations if polar == "iterative" else 0
-                        out.append(StepFeatures(linear, quadratic, ground, pins, polar, iters, diagnostics))
+                    for clusters in (False, True):
+                        for plasticity in (False, True):
+                            for polar in ("svd", "svd64", "iterative"):
+                                iters = StepFeatures.polar_iterations if polar == "iterative" else 0
+                                out.append(
+                                    StepFeatures(
+                                        linear, quadratic, ground, pins, polar, iters, clusters, plasticity,
+                                        diagnostics,
+                                    )
+                                )  # fmt: skip
     return out

@@ -77,7 +77,7 @@ class NumpyStep:
         aqq = np.einsum("oi,oij,oik->ojk", m, q, q)
         self.aqq_inv = np.linalg.inv(aqq).astype(np.float32)
         if model_name == "quadratic":
-            inv_size = model.object_quad_inv_size.numpy()[0]
+            inv_size = model.group_quad_inv_size.numpy()[0]
             qt = np.stack([quad_coords(qo, inv_size) for qo in q])
             aqq9 = np.einsum("oi,oij,oik->ojk", m, qt, qt)
             self.aqq9_inv = np.linalg.pinv(aqq9).astype(np.float32)

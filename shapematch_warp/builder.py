@@ -68,6 +68,79 @@ class Material:
             raise ValueError(f"damping must be finite and >= 0 [1/s], got {self.damping}")
 
 
+@dataclass(frozen=True)
+class Clusters:
+    """Overlapping cubical match regions (Müller 2005 §4.4).
+
+    The rest shape's bounding box is cut into a grid of cells, either
+    ``count`` cells per axis or cubes of edge ``cell`` [m]; each cell grows
+    by ``overlap`` cell widths on every side into a region, so that
+    neighbouring regions share vertices. Each non-empty region is one match
+    group; groups with fewer than 4 vertices or no volume (planar, collinear)
+    are merged into their nearest neighbour.
+
+    Attributes:
+        cell: cell edge [m], or None.
+        count: cells per axis (3 ints >= 1), or None.
+        overlap: growth of each cell on every side, in cell widths, in [0, 1].
+    """
+
+    cell: float | None = None
+    count: tuple[int, int, int] | None = None
+    overlap: float = 0.5
+
+    def __post_init__(self):
+        if (self.cell is None) == (self.count is None):
+            raise ValueError("clusters need exactly one of cell [m] or count")
+        if self.cell is not None and not (math.isfinite(self.cell) and self.cell > 0):
+            raise ValueError(f"cluster cell must be > 0 [m], got {self.cell}")
+        if self.count is not None:
+            c = tuple(int(n) for n in self.count)
+            if len(c) != 3 or min(c) < 1:
+                raise ValueError(f"cluster count must be 3 integers >= 1, got {self.count!r}")
+            object.__setattr__(self, "count", c)
+        if not (0.0 <= self.overlap <= 1.0):
+            raise ValueError(f"cluster overlap must be in [0, 1], got {self.overlap}")
+
+
+@dataclass(frozen=True)
+class Plasticity:
+    """Plastic flow of each match group (Müller 2005 §4.5).
+
+    With A = R S the group's linear fit: where ‖S - I‖ > ``yield_strain``,
+    S_p <- [I + h ``creep`` (S - I)] S_p; ‖S_p - I‖ is capped at
+    ``max_strain``; det S_p = 1. The rest shape becomes S_p q.
+
+    Attributes:
+        yield_strain: yield threshold on ‖S - I‖ (Frobenius), >= 0.
+        creep: flow rate [1/s], time-step independent, >= 0.
+        max_strain: largest plastic strain ‖S_p - I‖, >= 0.
+    """
+
+    yield_strain: float = 0.05
+    creep: float = 10.0
+    max_strain: float = 0.5
+
+    def __post_init__(self):
+        for name in ("yield_strain", "creep", "max_strain"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"plasticity {name} must be finite and >= 0, got {value}")
+
+
+@dataclass
+class _Group:
+    """Mass-normalised rest data of one match group (weights of the whole object sum to 1)."""
+
+    members: np.ndarray | None  # vertex indices (local), or None for the whole object
+    center: np.ndarray  # rest centre of mass relative to the object's [m], [3]
+    mass: float  # mass fraction of the object, (0, 1] (more than 1 in total with overlaps)
+    aqq_inv: np.ndarray  # (Σ w q qᵀ)⁻¹ [1/m²], [3, 3]
+    aqq_inv_quad: np.ndarray  # (Σ w q~ q~ᵀ)⁻¹, [9, 9]
+    mq_quad: np.ndarray  # Σ w q~, [9]
+    size: float  # RMS radius sqrt(tr Σ w q qᵀ / Σ w) [m]; q~ uses q²/size
+
+
 @dataclass
 class _RestShape:
     """Mass-normalised rest data of one mesh at one scale (total mass 1)."""
@@ -76,10 +149,8 @@ class _RestShape:
     rest: np.ndarray  # rest offsets from the centre of mass [m], [n, 3]
     com: np.ndarray  # centre of mass in mesh coordinates [m], [3]
     volume: float  # enclosed volume [m³], NaN if not closed
-    aqq_inv: np.ndarray  # (Σ w q qᵀ)⁻¹ [1/m²], [3, 3]
-    aqq_inv_quad: np.ndarray  # (Σ w q~ q~ᵀ)⁻¹, [9, 9]
-    mq_quad: np.ndarray  # Σ w q~, [9]
-    size: float  # RMS radius sqrt(tr Σ w q qᵀ) [m]; q~ uses q²/size (see Model)
+    groups: list[_Group]  # one for the whole object, or the clusters
+    inv_group_count: np.ndarray | None  # 1 / groups per vertex [n], None without clusters
 
 
 def quad_coords(q: np.ndarray, inv_size: float) -> np.ndarray:
@@ -117,7 +188,9 @@ def _volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
-def _rest_shape(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray | None) -> _RestShape:
+def _rest_shape(
+    vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray | None, clusters: Clusters | None
+) -> _RestShape:
     n = len(vertices)
     if weights is None:
         if len(faces):
@@ -137,20 +210,96 @@ def _rest_shape(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray | N
     w = w / w.sum()
     com = w @ vertices
     rest = vertices - com
-    aqq = np.einsum("i,ij,ik->jk", w, rest, rest)
-    size = math.sqrt(max(np.trace(aqq), 0.0)) or 1.0
-    qt = quad_coords(rest, 1.0 / size)
-    aqq_quad = np.einsum("i,ij,ik->jk", w, qt, qt)
+    if clusters is None:
+        groups = [_group(rest, w, None)]
+        inv_count = None
+    else:
+        groups = _cluster_groups(rest, w, clusters)
+        if len(groups) == 1:
+            groups, inv_count = [_group(rest, w, None)], None
+        else:
+            count = np.zeros(n)
+            for g in groups:
+                count[g.members] += 1
+            if count.min() < 1:  # every region grows from a cell of a grid over the bounding box
+                raise AssertionError("a vertex belongs to no cluster")
+            inv_count = 1.0 / count
     return _RestShape(
         weights=w,
         rest=rest,
         com=com,
         volume=_volume(vertices, faces),
+        groups=groups,
+        inv_group_count=inv_count,
+    )
+
+
+def _group(rest: np.ndarray, w: np.ndarray, members: np.ndarray | None) -> _Group:
+    """Rest data of the group of ``members`` (all vertices if None)."""
+    if members is not None:
+        rest, w = rest[members], w[members]
+    mass = float(w.sum())
+    center = (w @ rest) / mass
+    q = rest - center
+    aqq = np.einsum("i,ij,ik->jk", w, q, q)
+    size = math.sqrt(max(np.trace(aqq) / mass, 0.0)) or 1.0
+    qt = quad_coords(q, 1.0 / size)
+    aqq_quad = np.einsum("i,ij,ik->jk", w, qt, qt)
+    return _Group(
+        members=members,
+        center=center,
+        mass=mass,
         aqq_inv=_pinv_sym(aqq),
         aqq_inv_quad=_pinv_sym(aqq_quad),
         mq_quad=w @ qt,
         size=size,
     )
+
+
+def _is_solid(rest: np.ndarray, w: np.ndarray, members: np.ndarray) -> bool:
+    """True if the group has at least 4 vertices spanning a volume (A_qq of full rank)."""
+    if len(members) < 4:
+        return False
+    q = rest[members] - (w[members] @ rest[members]) / w[members].sum()
+    lam = np.linalg.eigvalsh(np.einsum("i,ij,ik->jk", w[members], q, q))
+    return bool(lam[0] > 1e-6 * lam[-1])
+
+
+def _cluster_groups(rest: np.ndarray, w: np.ndarray, spec: Clusters) -> list[_Group]:
+    """Overlapping regions of a grid over the rest shape's bounding box, as match groups."""
+    lo, hi = rest.min(axis=0), rest.max(axis=0)
+    extent = hi - lo
+    if spec.count is not None:
+        counts = np.array(spec.count)
+    else:
+        counts = np.maximum(1, np.ceil(extent / spec.cell - 1e-9)).astype(int)
+    width = np.where(extent > 0, extent / counts, 1.0)
+    cell = np.clip(np.floor((rest - lo) / width).astype(int), 0, counts - 1)
+    regions = []
+    for idx in np.ndindex(*counts):
+        idx = np.array(idx)
+        a = lo + (idx - spec.overlap) * width
+        b = lo + (idx + 1 + spec.overlap) * width
+        inside = np.all((rest >= a - 1e-9 * width) & (rest <= b + 1e-9 * width), axis=1)
+        # A vertex always belongs to the region of its own cell.
+        inside |= np.all(cell == idx, axis=1)
+        members = np.flatnonzero(inside)
+        if len(members):
+            regions.append(members)
+    # Merge regions too small or flat to match into their nearest neighbour.
+    while len(regions) > 1:
+        bad = [k for k, m in enumerate(regions) if not _is_solid(rest, w, m)]
+        if not bad:
+            break
+        k = bad[0]
+        centers = np.array([rest[m].mean(axis=0) for m in regions])
+        d = np.linalg.norm(centers - centers[k], axis=1)
+        d[k] = np.inf
+        j = int(np.argmin(d))
+        regions[j] = np.union1d(regions[j], regions[k])
+        del regions[k]
+    unique = {m.tobytes(): m for m in regions}
+    return [_group(rest, w, m.astype(np.int64)) for m in unique.values()]
 
 
 def _rotation_matrix(rotation) -> np.ndarray:
@@ -215,6 +364,7 @@ class _Object:
     velocity: np.ndarray
     angular_velocity: np.ndarray
     pinned: np.ndarray | None
+    plasticity: Plasticity | None
 
 
 class ModelBuilder:
@@ -267,6 +417,8 @@ class ModelBuilder:
         angular_velocity: Sequence[float] = (0.0, 0.0, 0.0),
         pinned: Sequence[int] | np.ndarray | None = None,
         vertex_weights: np.ndarray | None = None,
+        clusters: Clusters | None = None,
+        plasticity: Plasticity | None = None,
         name: str | None = None,
     ) -> int:
         """Adds one object and returns its index.
@@ -286,6 +438,8 @@ class ModelBuilder:
             pinned: indices of kinematic vertices (they never move; they keep
                 their mass in the centroid and A_pq).
             vertex_weights: relative vertex masses instead of area lumping, [n].
+            clusters: overlapping match regions (default: the whole object is one group).
+            plasticity: plastic flow of each group (default: elastic).
             name: object name (for USD); default ``object_<index>``.
 
         Vertex masses default to area lumping,
@@ -316,9 +470,9 @@ class ModelBuilder:
             vw, weights_key = None, None
         # Copies share one array (and faces): key on identity, but keep the
         # array alive so the id is not reused while the builder exists.
-        key = (id(vertices), id(faces), tuple(s), weights_key)
+        key = (id(vertices), id(faces), tuple(s), weights_key, clusters)
         if key not in self._shapes:
-            self._shapes[key] = _rest_shape(v * s, f, vw)
+            self._shapes[key] = _rest_shape(v * s, f, vw, clusters)
             self._shape_vertices[key] = (vertices, faces)
         shape = self._shapes[key]
 
@@ -358,6 +512,7 @@ class ModelBuilder:
                 velocity=_vec3(velocity, f"object {name!r}: velocity"),
                 angular_velocity=_vec3(angular_velocity, f"object {name!r}: angular_velocity"),
                 pinned=pins,
+                plasticity=plasticity,
             )
         )
         return index
@@ -367,6 +522,12 @@ class ModelBuilder:
         obj = self._objects[index]
         shape = self._shapes[obj.shape_key]
         return shape.rest, shape.weights * obj.mass
+
+    def object_groups(self, index: int) -> list[np.ndarray]:
+        """Vertex indices (local to the object) of each match group of object ``index``."""
+        obj = self._objects[index]
+        shape = self._shapes[obj.shape_key]
+        return [np.arange(len(shape.rest)) if g.members is None else g.members for g in shape.groups]
 
     def finalize(self, device=None, precision: str = "float32") -> Model:
         """Builds the :class:`Model` on ``device`` (default: Warp's default device).
@@ -414,11 +575,46 @@ class ModelBuilder:
         alpha_raw = np.array([np.nan if o.material.alpha is None else o.material.alpha for o in objs])
         model_ids = np.array([o.model for o in objs], dtype=np.int32)
         has_quad = bool(np.any(model_ids == MODEL_QUADRATIC))
+        plastic = np.array(
+            [
+                (0.0, 0.0, 0.0)
+                if o.plasticity is None
+                else (o.plasticity.yield_strain, o.plasticity.creep, o.plasticity.max_strain)
+                for o in objs
+            ]
+        )
+        has_plasticity = bool(np.any(plastic[:, 1] > 0))
+
+        # Match groups, flat over all objects (CSR per object, members CSR per group).
+        group_counts = np.array([len(s.groups) for s in shapes], dtype=np.int64)
+        group_start = np.zeros(len(objs) + 1, dtype=np.int64)
+        np.cumsum(group_counts, out=group_start[1:])
+        has_clusters = bool(np.any(group_counts > 1))
+        groups = [(g, k) for k, s in enumerate(shapes) for g in s.groups]
+        members = [(np.arange(counts[k]) if g.members is None else g.members) + start[k] for g, k in groups]
+        member_start = np.zeros(len(groups) + 1, dtype=np.int64)
+        np.cumsum([len(m) for m in members], out=member_start[1:])
+        if member_start[-1] >= 2**31:
+            raise ValueError(f"too many cluster memberships for int32 offsets: {member_start[-1]}")
+        # Group data are per unit object mass (weights are object mass fractions).
+        gobj = np.array([objs[k].mass for _, k in groups])
+        gmass = np.array([g.mass for g, _ in groups]) * gobj
+        inv_count = (
+            np.concatenate(
+                [
+                    np.ones(counts[k]) if s.inv_group_count is None else s.inv_group_count
+                    for k, s in enumerate(shapes)
+                ]
+            )
+            if has_clusters
+            else np.ones(1)
+        )
+        rot_groups = np.repeat(rot0, group_counts, axis=0)
 
         def arr(a, dtype):
             return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
 
-        n_quad = len(objs) if has_quad else 1
+        n_quad = len(groups) if has_quad else 1
         return Model(
             device=device,
             precision=precision,
@@ -426,26 +622,33 @@ class ModelBuilder:
             gravity=self.gravity,
             ground=self.ground,
             object_count=len(objs),
+            group_count=len(groups),
             vertex_count=int(start[-1]),
             object_vertex_start=arr(start.astype(np.int32), wp.int32),
+            object_group_start=arr(group_start.astype(np.int32), wp.int32),
             object_model=arr(model_ids, wp.int32),
             object_mass=arr(masses, scalar),
             object_beta=arr([o.material.beta for o in objs], scalar),
             object_stiffness=arr(stiffness, scalar),
             object_alpha_raw=arr(alpha_raw, scalar),
             object_damping=arr([o.material.damping for o in objs], scalar),
-            object_aqq_inv=arr(
-                np.stack([s.aqq_inv / o.mass for s, o in zip(shapes, objs, strict=True)]), t.mat33
+            object_plastic=arr(plastic, t.vec3),
+            group_member_start=arr(member_start.astype(np.int32), wp.int32),
+            group_members=arr(
+                np.concatenate(members).astype(np.int32) if has_clusters else np.zeros(1, np.int32), wp.int32
             ),
-            object_aqq_inv_quad=arr(
-                np.stack([s.aqq_inv_quad / o.mass for s, o in zip(shapes, objs, strict=True)])
+            group_rest_center=arr(np.stack([g.center for g, _ in groups]), t.vec3),
+            group_mass=arr(gmass, scalar),
+            group_aqq_inv=arr(np.stack([g.aqq_inv for g, _ in groups]) / gobj[:, None, None], t.mat33),
+            group_aqq_inv_quad=arr(
+                np.stack([g.aqq_inv_quad for g, _ in groups]) / gobj[:, None, None]
                 if has_quad
                 else np.zeros((n_quad, 9, 9)),
                 t.mat99,
             ),
-            object_quad_inv_size=arr([1.0 / s.size for s in shapes], scalar),
-            object_mq_quad=arr(
-                np.stack([s.mq_quad * o.mass for s, o in zip(shapes, objs, strict=True)])
+            group_quad_inv_size=arr([1.0 / g.size for g, _ in groups], scalar),
+            group_mq_quad=arr(
+                np.stack([g.mq_quad for g, _ in groups]) * gobj[:, None]
                 if has_quad
                 else np.zeros((n_quad, 9)),
                 t.vec9,
@@ -453,12 +656,16 @@ class ModelBuilder:
             vertex_rest=arr(rest, t.vec3),
             vertex_mass=arr(vmass, scalar),
             vertex_pinned=arr(pinned if has_pins else np.zeros(1, np.uint8), wp.uint8),
+            vertex_inv_group_count=arr(inv_count, scalar),
             initial_positions=x0,
             initial_velocities=v0,
-            initial_rotations=rot0,
+            initial_rotations=rot_groups,
             object_names=[o.name for o in objs],
             object_faces=[o.faces for o in objs],
             host_object_vertex_start=start,
             host_object_model=model_ids,
+            host_object_group_start=group_start,
             has_pins=has_pins,
+            has_clusters=has_clusters,
+            has_plasticity=has_plasticity,
         )

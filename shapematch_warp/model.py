@@ -1,7 +1,10 @@
 """Model (static, built once) and State (what a step changes) of a batch.
 
 Arrays are flat over all vertices of all objects (structure of arrays), with
-CSR offsets per object. Shapes use V = vertex count, O = object count.
+CSR offsets per object and per match group. An object without clusters is
+one group; a clustered object has several overlapping ones. Shapes use
+V = vertex count, O = object count, G = group count (G = O without clusters),
+K = total group memberships.
 """
 
 from __future__ import annotations
@@ -35,21 +38,29 @@ class Model:
 
     Device arrays (``wp.array``):
         object_vertex_start: first vertex of each object, shape [O + 1], int32 (CSR).
+        object_group_start: first match group of each object, shape [O + 1], int32 (CSR).
         object_model: 0 rigid, 1 linear, 2 quadratic, shape [O], int32.
         object_mass: total mass [kg], shape [O].
         object_beta: linear/quadratic blend β, shape [O].
         object_stiffness: k [1/s²], shape [O]; alpha = min(1, k h²). NaN where a raw alpha is given.
         object_alpha_raw: per-step alpha (time-step dependent), shape [O]; NaN where stiffness is given.
         object_damping: c [1/s], shape [O]; velocity kept per step exp(-c h).
-        object_aqq_inv: (Σ m q qᵀ)⁻¹ [1/(kg m²)], shape [O], mat33.
-        object_aqq_inv_quad: (Σ m q~ q~ᵀ)⁻¹, regularised, shape [O], 9x9 (zeros when no quadratic object).
-        object_quad_inv_size: 1/L [1/m], L the object's RMS rest radius; the
-            quadratic coordinates are q~ = [x, y, z, x²/L, y²/L, z²/L, xy/L, yz/L, zx/L],
-            all in metres, so that Ã_qq stays well conditioned at any size, shape [O].
-        object_mq_quad: Σ m q~ [kg m], shape [O], vec9.
+        object_plastic: (yield, creep [1/s], max) of plastic flow, zeros where elastic, shape [O], vec3.
+        group_member_start: first membership of each group, shape [G + 1], int32 (CSR into group_members).
+        group_members: vertex index of each membership, shape [K], int32 (size 1 without clusters:
+            a single group is its object's contiguous vertex range).
+        group_rest_center: rest centre of mass of the group relative to its object's [m], shape [G], vec3.
+        group_mass: group mass [kg] (a vertex counts fully in each of its groups), shape [G].
+        group_aqq_inv: (Σ m q qᵀ)⁻¹ [1/(kg m²)] over the group, pseudo-inverse, shape [G], mat33.
+        group_aqq_inv_quad: (Σ m q~ q~ᵀ)⁻¹, pseudo-inverse, shape [G], 9x9 (size 1 without quadratic objects).
+        group_quad_inv_size: 1/L [1/m], L the group's RMS rest radius; the quadratic coordinates
+            are q~ = [x, y, z, x²/L, y²/L, z²/L, xy/L, yz/L, zx/L], all in metres, so that
+            Ã_qq stays well conditioned at any size, shape [G].
+        group_mq_quad: Σ m q~ [kg m], shape [G], vec9 (size 1 without quadratic objects).
         vertex_rest: rest offset q from the object's rest centre of mass [m], shape [V], vec3.
         vertex_mass: vertex masses [kg], shape [V].
         vertex_pinned: 1 for kinematic (pinned) vertices, shape [V], uint8 (size 1 if none).
+        vertex_inv_group_count: 1 / number of groups of each vertex, shape [V] (size 1 without clusters).
 
     Host data:
         object_names, object_faces (int32 [F, 3] per object, shared between
@@ -62,22 +73,30 @@ class Model:
     gravity: tuple[float, float, float]
     ground: Ground | None
     object_count: int
+    group_count: int
     vertex_count: int
 
     object_vertex_start: wp.array
+    object_group_start: wp.array
     object_model: wp.array
     object_mass: wp.array
     object_beta: wp.array
     object_stiffness: wp.array
     object_alpha_raw: wp.array
     object_damping: wp.array
-    object_aqq_inv: wp.array
-    object_aqq_inv_quad: wp.array
-    object_quad_inv_size: wp.array
-    object_mq_quad: wp.array
+    object_plastic: wp.array
+    group_member_start: wp.array
+    group_members: wp.array
+    group_rest_center: wp.array
+    group_mass: wp.array
+    group_aqq_inv: wp.array
+    group_aqq_inv_quad: wp.array
+    group_quad_inv_size: wp.array
+    group_mq_quad: wp.array
     vertex_rest: wp.array
     vertex_mass: wp.array
     vertex_pinned: wp.array
+    vertex_inv_group_count: wp.array
 
     # Initial state (host, float64) and host-side descriptions.
     initial_positions: np.ndarray
@@ -87,7 +106,10 @@ class Model:
     object_faces: list[np.ndarray]
     host_object_vertex_start: np.ndarray
     host_object_model: np.ndarray
+    host_object_group_start: np.ndarray
     has_pins: bool
+    has_clusters: bool
+    has_plasticity: bool
     extras: dict = field(default_factory=dict)
 
     @property
@@ -104,10 +126,12 @@ class Model:
         """Returns a new State at the model's initial positions and velocities."""
         t = types_for(self.scalar)
         with wp.ScopedDevice(self.device):
+            eye = np.broadcast_to(np.eye(3), (self.group_count if self.has_plasticity else 1, 3, 3))
             return State(
                 x=wp.array(self.initial_positions, dtype=t.vec3),
                 v=wp.array(self.initial_velocities, dtype=t.vec3),
-                object_rotation=wp.array(self.initial_rotations, dtype=t.quat),
+                group_rotation=wp.array(self.initial_rotations, dtype=t.quat),
+                group_plastic=wp.array(np.ascontiguousarray(eye), dtype=t.mat33),
             )
 
 
@@ -118,16 +142,20 @@ class State:
     Attributes:
         x: vertex positions [m], shape [V], vec3.
         v: vertex velocities [m/s], shape [V], vec3.
-        object_rotation: rotation of each object's match (quaternion x, y, z, w),
-            shape [O]; the warm start of the iterative polar decomposition.
+        group_rotation: rotation of each group's match (quaternion x, y, z, w),
+            shape [G]; the warm start of the iterative polar decomposition.
+        group_plastic: plastic deformation S_p of each group's rest shape (symmetric,
+            det 1), shape [G] (size 1 when no object is plastic), mat33.
     """
 
     x: wp.array
     v: wp.array
-    object_rotation: wp.array
+    group_rotation: wp.array
+    group_plastic: wp.array
 
     def assign(self, other: State) -> None:
         """Copies ``other`` into this state (no allocation)."""
         self.x.assign(other.x)
         self.v.assign(other.v)
-        self.object_rotation.assign(other.object_rotation)
+        self.group_rotation.assign(other.group_rotation)
+        self.group_plastic.assign(other.group_plastic)

@@ -33,18 +33,19 @@ _OBJECT_COST_IN_VERTICES = 100
 
 @dataclass
 class Diagnostics:
-    """Per-object and per-vertex intermediate results of the last substep.
+    """Per-group and per-vertex intermediate results of the last substep.
 
     Written only by a solver made with ``diagnostics=True`` (tests, tools).
+    Groups are objects for objects without clusters.
 
     Attributes:
-        centroid: centre of mass [m], shape [O], vec3.
+        centroid: centre of mass [m], shape [G], vec3.
         apq: A_pq = Σ m (x - c) qᵀ [kg m²] (3x3 block), or for quadratic
-            objects Ã_pq = Σ m (x - c) q~ᵀ (3x9; q~ as in ``Model.object_quad_inv_size``), shape [O], 3x9.
-        rotation: polar rotation R of A_pq, shape [O], mat33.
-        transform: goal map T (3x9: linear block first; zero quadratic block
-            for rigid and linear objects), shape [O].
-        goal: goal position g of each vertex [m], shape [V], vec3.
+            objects Ã_pq = Σ m (x - c) q~ᵀ (3x9; q~ as in ``Model.group_quad_inv_size``), shape [G], 3x9.
+        rotation: polar rotation R of A_pq, shape [G], mat33.
+        transform: goal map T (3x9: linear block first; zero quadratic blocks
+            for rigid and linear objects), shape [G].
+        goal: goal position g of each vertex [m] (mean over its groups), shape [V], vec3.
     """
 
     centroid: wp.array
@@ -56,7 +57,11 @@ class Diagnostics:
 
 def _split_shards(model: Model, n: int) -> list[tuple[int, int]]:
     """Contiguous (first object, object count) ranges of about equal cost."""
-    counts = np.diff(model.host_object_vertex_start) + _OBJECT_COST_IN_VERTICES
+    groups = np.diff(model.host_object_group_start)
+    counts = (
+        np.diff(model.host_object_vertex_start) * np.where(groups > 1, 2, 1)
+        + _OBJECT_COST_IN_VERTICES * groups
+    )
     cum = np.cumsum(counts)
     bounds = [0]
     for k in range(1, n):
@@ -108,6 +113,8 @@ class Solver:
             quadratic=model.has_quadratic,
             ground=model.ground is not None,
             pins=model.has_pins,
+            clusters=model.has_clusters,
+            plasticity=model.has_plasticity,
             polar=polar,
             polar_iterations=int(polar_iterations) if polar == "iterative" else 0,
             diagnostics=diagnostics,
@@ -125,7 +132,8 @@ class Solver:
             self.object_alpha = wp.array(alpha, dtype=scalar)
             self.object_keep = wp.array(keep, dtype=scalar)
             nv = model.vertex_count if diagnostics else 1
-            no = model.object_count if diagnostics else 1
+            no = model.group_count if diagnostics else 1
+            self.vertex_goal_sum = wp.zeros(model.vertex_count if model.has_clusters else 1, dtype=t.vec3)
             self.diagnostics = Diagnostics(
                 centroid=wp.zeros(no, dtype=t.vec3),
                 apq=wp.zeros(no, dtype=t.mat39),
@@ -153,19 +161,21 @@ class Solver:
 
     def _shard_launches(self, state: State) -> list:
         """Recorded launches of every shard, bound to ``state``'s arrays (cached)."""
-        key = (id(state.x), id(state.v), id(state.object_rotation))
+        key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
         launches = self._launches.get(key)
         if launches is None:
             m, d, s = self.model, self.diagnostics, self.model.scalar
             launches = []
             for first, count in self.shards:
                 inputs = [
-                    m.object_vertex_start, m.object_model, m.object_mass, m.object_beta, m.object_aqq_inv,
-                    m.object_aqq_inv_quad, m.object_quad_inv_size, m.object_mq_quad, m.vertex_rest,
-                    m.vertex_mass, m.vertex_pinned, types_for(s).vec3(*m.gravity),
-                    s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
+                    m.object_vertex_start, m.object_group_start, m.object_model, m.object_beta,
+                    m.object_plastic, m.group_member_start, m.group_members, m.group_rest_center,
+                    m.group_mass, m.group_aqq_inv, m.group_aqq_inv_quad, m.group_quad_inv_size,
+                    m.group_mq_quad, m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count,
+                    types_for(s).vec3(*m.gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
                     first, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed),
-                    state.x, state.v, state.object_rotation,
+                    state.x, state.v, state.group_rotation, state.group_plastic,
+                    self.vertex_goal_sum,
                     d.centroid, d.apq, d.rotation, d.transform, d.goal,
                 ]  # fmt: skip
                 launches.append(
@@ -196,7 +206,7 @@ class Solver:
         """
         if substeps < 1:
             return
-        key = (id(state.x), id(state.v), id(state.object_rotation), substeps)
+        key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic), substeps)
         graphs = self._graphs.get(key)
         if graphs is None:
             launches = self._shard_launches(state)
