@@ -2,39 +2,52 @@
 
 Every production variant of every kernel, in both precisions, for sm_75
 (Turing) and sm_90 (Hopper). The cubins go to a folder under Warp's kernel
-cache, so a second run only checks that they are there.
+cache, so a second run only checks that they are there. The variants are
+compiled in one worker process per CPU core.
 """
 
 import os
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 
-import pytest
 import warp as wp
 
 from shapematch_warp.kernels.shape_match import all_step_features, step_kernel
 from shapematch_warp.kernels.stream import stream_kernel
 
 ARCHS = [75, 90]
+PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
 
 
 def _aot_dir() -> str:
     return os.path.join(wp.config.kernel_cache_dir or os.path.expanduser("~/.cache/warp"), "shapematch-aot")
 
 
-def _compile(kernel):
-    paths = wp.compile_aot_module(kernel.module, arch=ARCHS, module_dir=_aot_dir())
-    assert len(paths) == len(ARCHS)
+def _compile_chunk(jobs) -> list[str]:
+    """Compiles (kind, precision, features index) jobs; returns the artifact paths."""
+    wp.config.quiet = True
+    variants = all_step_features()
+    out = []
+    for kind, precision, index in jobs:
+        scalar = PRECISIONS[precision]
+        kernel = stream_kernel(scalar) if kind == "stream" else step_kernel(scalar, variants[index])
+        paths = wp.compile_aot_module(kernel.module, arch=ARCHS, module_dir=_aot_dir())
+        assert len(paths) == len(ARCHS), (kind, precision, index, paths)
+        out += [str(p) for p in paths]
+    return out
+
+
+def test_every_kernel_variant_compiles_for_cuda():
+    variants = all_step_features()
+    # 6 on/off features (linear, quadratic, ground, pins, clusters, plasticity) x 3 polar methods.
+    assert len(variants) == 2**6 * 3
+    assert len(set(variants)) == len(variants)
+    jobs = [("step", p, i) for p in PRECISIONS for i in range(len(variants))]
+    jobs += [("stream", p, -1) for p in PRECISIONS]
+    workers = max(1, min(os.cpu_count() or 1, 4))
+    chunks = [jobs[k::workers] for k in range(workers)]
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        paths = [p for chunk in pool.map(_compile_chunk, chunks) for p in chunk]
+    assert len(paths) == len(jobs) * len(ARCHS)
     for p in paths:
         assert os.path.getsize(p) > 0, p
-
-
-@pytest.mark.parametrize("precision", [wp.float32, wp.float64], ids=["float32", "float64"])
-def test_step_kernel_variants_compile_for_cuda(precision):
-    variants = all_step_features()
-    assert len(variants) == 48
-    for features in variants:
-        _compile(step_kernel(precision, features))
-
-
-@pytest.mark.parametrize("precision", [wp.float32, wp.float64], ids=["float32", "float64"])
-def test_stream_kernel_compiles_for_cuda(precision):
-    _compile(stream_kernel(precision))

@@ -1,0 +1,246 @@
+"""Running a scene: build, simulate frame by frame, stream the frames to USD.
+
+Example:
+    >>> import shapematch_warp as sm
+    >>> scene = sm.load_scene("scenes/three_shapes.toml")
+    >>> summary = sm.run_scene(scene, "three_shapes.usd", frames=60)
+    >>> print(summary.line())
+
+Everything that can be checked before simulating is checked first (scene
+values, output path, device), and the USD file is only created after the
+model is built, so a bad input never leaves a file behind. The writer puts
+frames in a temporary file next to the output and renames it on success; any
+failure or interrupt during the run deletes it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import OutputError, SimulationError
+from .scene import Scene, load_scene
+
+__all__ = ["RunSummary", "check_output_path", "default_output_path", "run_scene"]
+
+USD_SUFFIXES = (".usd", ".usdc", ".usda")
+
+ProgressCallback = Callable[[int, int], None]
+"""``progress(frame, frames)``: called after frame ``frame`` of 0..``frames`` is done."""
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What a run did and how fast.
+
+    Attributes:
+        scene: the scene file (as named by the user).
+        output: the USD file written, or None (``write=False``).
+        objects: number of objects.
+        vertices: number of vertices (particles).
+        frames: frames simulated after frame 0 (so ``frames + 1`` were written).
+        substeps: substeps per frame.
+        device: Warp device the run used.
+        precision: ``"float32"`` or ``"float64"``.
+        build_seconds: building the model and the solver (kernel compile or cache load) [s].
+        simulate_seconds: inside the solver's substeps [s].
+        seconds: the whole run, from build to closed file [s].
+    """
+
+    scene: str
+    output: Path | None
+    objects: int
+    vertices: int
+    frames: int
+    substeps: int
+    device: str
+    precision: str
+    build_seconds: float
+    simulate_seconds: float
+    seconds: float
+
+    @property
+    def vertex_steps(self) -> int:
+        """Vertices times substeps simulated."""
+        return self.vertices * self.frames * self.substeps
+
+    @property
+    def vertex_steps_per_second(self) -> float:
+        """Simulation throughput [vertex-steps/s] (NaN for a run of 0 frames)."""
+        return self.vertex_steps / self.simulate_seconds if self.simulate_seconds > 0 else math.nan
+
+    def line(self) -> str:
+        """One line for people, e.g. for the end of a command-line run."""
+        rate = self.vertex_steps_per_second
+        rate_text = f", {rate / 1e6:.3g} M vertex-steps/s" if math.isfinite(rate) else ""
+        where = f"-> {self.output}" if self.output is not None else "(not written)"
+        return (
+            f"{self.scene}: {self.objects} objects, {self.vertices} vertices, "
+            f"{self.frames} frames x {self.substeps} substeps in {self.seconds:.2f} s "
+            f"(simulation {self.simulate_seconds:.2f} s{rate_text}) {where}"
+        )
+
+
+def default_output_path(scene: Scene) -> Path:
+    """``<scene file stem>.usd`` in the current folder (``scene.usd`` for a scene without a file)."""
+    stem = scene.path.stem if scene.path is not None else "scene"
+    return Path(f"{stem}.usd")
+
+
+def check_output_path(path: str | os.PathLike) -> Path:
+    """Checks that a USD file can be created at ``path``, before any simulation time is spent.
+
+    Raises:
+        OutputError: wrong extension, missing folder, a folder in the way, or no write permission.
+    """
+    p = Path(os.fspath(path))
+    if p.suffix.lower() not in USD_SUFFIXES:
+        raise OutputError(f"{p}: output must end in {', '.join(USD_SUFFIXES)}")
+    folder = p.parent
+    if not folder.is_dir():
+        raise OutputError(f"{p}: output folder {str(folder)!r} does not exist")
+    if p.is_dir():
+        raise OutputError(f"{p}: output path is a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{p}: output folder {str(folder)!r} is not writable")
+    return p
+
+
+def _first_bad_object(model, x: np.ndarray) -> str:
+    bad = int(np.flatnonzero(~np.isfinite(x).all(axis=1))[0])
+    obj = int(np.searchsorted(model.host_object_vertex_start, bad, side="right")) - 1
+    return model.object_names[obj]
+
+
+def run_scene(
+    scene: Scene | str | os.PathLike,
+    output: str | os.PathLike | None = None,
+    *,
+    frames: int | None = None,
+    device=None,
+    precision: str | None = None,
+    write: bool = True,
+    progress: ProgressCallback | None = None,
+    threads: int | None = None,
+) -> RunSummary:
+    """Simulates a scene and streams it to a USD file.
+
+    Frame 0 is the initial state; each of the ``frames`` frames after it
+    advances the solver by the scene's ``substeps`` and is written to the
+    file as soon as it is made, so memory use does not grow with the run.
+
+    Args:
+        scene: a :class:`Scene`, or the path of a scene file to load.
+        output: the USD file (``.usd``, ``.usdc`` or ``.usda``); default
+            :func:`default_output_path`. Ignored when ``write`` is False.
+        frames: frames after frame 0; default the scene's ``simulation.frames``.
+        device: Warp device, e.g. ``"cpu"`` or ``"cuda:0"`` (default: Warp's default).
+        precision: ``"float32"`` or ``"float64"``; default the scene's.
+        write: False to simulate without writing anything (benchmarks).
+        progress: called as ``progress(frame, frames)`` after each frame.
+        threads: CPU shards launched in parallel (default: the CPU count).
+
+    Returns:
+        What was done and how fast.
+
+    Raises:
+        SceneError: an invalid scene, or an object the builder rejected.
+        OutputError: the output file cannot be created.
+        SimulationError: positions became non-finite.
+        ValueError: invalid ``frames``, ``precision`` or ``device``.
+    """
+    import warp as wp
+
+    from .usd import UsdAnimationWriter
+
+    start = time.perf_counter()
+    if not isinstance(scene, Scene):
+        scene = load_scene(scene)
+    sim = scene.simulation
+    frames = sim.frames if frames is None else frames
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
+        raise ValueError(f"frames must be an integer >= 0, got {frames!r}")
+    out = None
+    if write:
+        out = check_output_path(output if output is not None else default_output_path(scene))
+    dev = wp.get_device(device)
+
+    model = scene.build(device=dev, precision=precision)
+    solver = scene.make_solver(model, threads=threads)
+    build_seconds = time.perf_counter() - start
+    simulate_seconds = 0.0
+    try:
+        state = model.state()
+        writer = None
+        if write:
+            try:
+                writer = UsdAnimationWriter(out, fps=sim.fps, start_frame=0, end_frame=frames, up_axis="Z")
+            except (OSError, ValueError) as exc:
+                raise OutputError(f"{out}: {exc}") from exc
+        try:
+            if writer is not None:
+                x0 = model.initial_positions
+                starts = model.host_object_vertex_start
+                for k, (name, faces) in enumerate(zip(model.object_names, model.object_faces, strict=True)):
+                    writer.add_mesh(name, x0[starts[k] : starts[k + 1]], faces)
+                if model.ground is not None:
+                    writer.add_ground(model.ground.height, scene.ground_half_size())
+                writer.write_frame(0, state.x.numpy())
+            if progress is not None:
+                progress(0, frames)
+            for frame in range(1, frames + 1):
+                t = time.perf_counter()
+                solver.advance(state, sim.substeps)
+                if writer is not None:
+                    x = state.x.numpy()  # waits for the device, so the timing is honest
+                    simulate_seconds += time.perf_counter() - t
+                    # A NaN would stop the writer with a less helpful message.
+                    if not np.isfinite(np.sum(x, dtype=np.float64)):
+                        raise SimulationError(
+                            f"frame {frame}: positions of object {_first_bad_object(model, x)!r} became "
+                            "non-finite (the simulation diverged)"
+                        )
+                    writer.write_frame(frame, x)
+                else:
+                    wp.synchronize_device(dev)
+                    simulate_seconds += time.perf_counter() - t
+                if progress is not None:
+                    progress(frame, frames)
+            if writer is None:
+                x = state.x.numpy()
+                if not np.isfinite(np.sum(x, dtype=np.float64)):
+                    raise SimulationError(
+                        f"positions of object {_first_bad_object(model, x)!r} became non-finite "
+                        "(the simulation diverged)"
+                    )
+            if writer is not None:
+                try:
+                    writer.close()
+                except OSError as exc:
+                    raise OutputError(f"{out}: {exc}") from exc
+        except BaseException:
+            # Also on KeyboardInterrupt: no half-written file under the output name.
+            if writer is not None:
+                writer.abort()
+            raise
+    finally:
+        solver.close()
+    return RunSummary(
+        scene=scene.file,
+        output=out,
+        objects=model.object_count,
+        vertices=model.vertex_count,
+        frames=frames,
+        substeps=sim.substeps,
+        device=str(dev),
+        precision=model.precision,
+        build_seconds=build_seconds,
+        simulate_seconds=simulate_seconds,
+        seconds=time.perf_counter() - start,
+    )

@@ -1,0 +1,779 @@
+"""Scene files: TOML in, a validated :class:`Scene` out, and from it a :class:`Model`.
+
+A scene file has three parts; every key is optional unless marked, and an
+unknown key anywhere is an error (so a typo never silently falls back to a
+default)::
+
+    [simulation]
+    fps = 60                  # frames per second of the animation (> 0)
+    substeps = 8              # substeps per frame (>= 1): h = 1 / (fps * substeps) [s]
+    frames = 180              # frames written after frame 0, the initial state (>= 0)
+    gravity = [0, 0, -9.81]   # [m/s²]; the ground is the plane z = height, so Z is up
+    precision = "float32"     # or "float64"
+    polar = "svd64"           # polar decomposition: "svd", "svd64" or "iterative"
+    polar_iterations = 4      # iterations of "iterative" (>= 1)
+
+    [ground]                  # leave the table out for no ground
+    height = 0.0              # [m]
+    restitution = 0.4         # normal velocity kept after a bounce, in [0, 1]
+    friction = 0.5            # Coulomb coefficient, >= 0
+    half_size = 12.0          # half edge of the square drawn in USD [m]; display only
+                              # (default: covers the objects' start positions)
+
+    [[objects]]               # one table per object (or grid of copies); at least one
+    name = "ball"             # USD prim name, made valid and unique (default: primitive or file stem)
+    mesh = { primitive = "icosphere", subdivisions = 3, radius = 0.5 }   # required
+    # mesh = { path = "meshes/bunny.obj" }   # any format trimesh reads, relative to this file
+    position = [0, 0, 2]      # where the mesh origin goes [m]
+    rotation = [0, 0, 0]      # Euler angles [deg]: about X, then Y, then Z (fixed axes), R = Rz Ry Rx
+    scale = 1.0               # or [sx, sy, sz] (> 0), applied to the mesh first
+    velocity = [0, 0, 0]      # initial velocity [m/s]
+    angular_velocity = [0, 0, 0]   # initial spin about the centre of mass [rad/s]
+    mass = 1.0                # [kg] (default 1 kg); or density [kg/m³] for a closed mesh, not both
+    model = "linear"          # "rigid", "linear" or "quadratic"
+    stiffness = 1.0e4         # k [1/s²]: alpha = min(1, k h²) per substep; or alpha (0, 1], not both
+    beta = 0.5                # blend of the linear/quadratic fit with the rotation, in [0, 1]
+    damping = 0.0             # c [1/s]: velocity kept per substep exp(-c h)
+    pinned = { indices = [0, 1] }   # vertices that never move; or
+    # pinned = { box = [[x0, y0, z0], [x1, y1, z1]] }  # all vertices in the box, in the mesh's
+    #                           own frame after scale, before rotation and translation
+    copies = { count = [10, 10, 1], spacing = 1.2 }    # a grid of copies, see below
+
+``copies`` keys: ``count`` (required, 3 integers >= 1), ``spacing`` (required,
+a number or 3 numbers [m]), ``jitter`` (a number or 3 numbers >= 0 [m],
+default 0), ``random_rotation`` (default false), ``seed`` (integer >= 0,
+default 0). Copy (i, j, k) is placed at ``position + (i, j, k) * spacing``
+plus a uniform random offset in [-jitter, +jitter] per axis, and is named
+``NAME_0000``, ``NAME_0001``, ... numbered with i fastest, then j, then k
+(number = i + nx (j + ny k)). With ``random_rotation`` each copy gets a
+uniformly random orientation (R = R_random R_euler). The random numbers come
+from a generator seeded with (seed, index of the [[objects]] table), so a
+scene gives the same copies every run.
+
+Meshes are built or read once per distinct primitive (same parameters) or
+file, and every object using them gets the same arrays, which lets the
+builder reuse their rest-shape work: 10 000 copies build in about a second.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from .builder import PRECISIONS, Material, ModelBuilder
+from .errors import SceneError
+from .kernels.polar import POLAR_METHODS
+from .kernels.types import MODEL_NAMES
+from .meshes import PRIMITIVES, MeshError, Param, TriMesh, load_mesh, make_primitive
+from .model import Model
+
+__all__ = [
+    "DEFAULT_STIFFNESS",
+    "GroundSettings",
+    "ObjectSpec",
+    "Scene",
+    "SimulationSettings",
+    "load_scene",
+    "parse_scene",
+]
+
+# Measured (60 fps, 8 substeps, quadratic, beta 0.5): at k = 400 1/s² a
+# 642-vertex sphere resting on the ground is squashed to 75% of its height;
+# at 1e4 it keeps ~93% and still jiggles visibly on impact.
+DEFAULT_STIFFNESS = 1.0e4
+"""Default k [1/s²] when a scene gives neither ``stiffness`` nor ``alpha``."""
+
+# A scene this big would take minutes just to build; beyond it a typo in
+# ``copies.count`` is far more likely than intent.
+MAX_OBJECTS = 1_000_000
+
+_MISSING = object()
+
+_TOP_KEYS = ("simulation", "ground", "objects")
+_SIMULATION_KEYS = ("fps", "substeps", "frames", "gravity", "precision", "polar", "polar_iterations")
+_GROUND_KEYS = ("height", "restitution", "friction", "half_size")
+_OBJECT_KEYS = (
+    "name", "mesh", "position", "rotation", "scale", "velocity", "angular_velocity", "mass", "density",
+    "model", "stiffness", "alpha", "beta", "damping", "pinned", "copies",
+)  # fmt: skip
+_PINNED_KEYS = ("indices", "box")
+_COPIES_KEYS = ("count", "spacing", "jitter", "random_rotation", "seed")
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """The ``[simulation]`` table.
+
+    Attributes:
+        fps: frames per second of the animation [1/s].
+        substeps: solver substeps per frame.
+        frames: frames simulated and written after frame 0 (the initial state).
+        gravity: gravitational acceleration [m/s²].
+        precision: ``"float32"`` or ``"float64"``.
+        polar: polar decomposition method of the solver.
+        polar_iterations: iterations of the ``"iterative"`` method.
+    """
+
+    fps: float = 60.0
+    substeps: int = 8
+    frames: int = 180
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
+    precision: str = "float32"
+    polar: str = "svd64"
+    polar_iterations: int = 4
+
+    @property
+    def dt(self) -> float:
+        """Substep length h = 1 / (fps · substeps) [s]."""
+        return 1.0 / (self.fps * self.substeps)
+
+
+@dataclass(frozen=True)
+class GroundSettings:
+    """The ``[ground]`` table: the plane z = height.
+
+    Attributes:
+        height: plane height [m].
+        restitution: normal velocity kept after a bounce, in [0, 1].
+        friction: Coulomb friction coefficient, >= 0.
+        half_size: half edge length of the square drawn in USD [m], or None
+            to fit the objects (display only: the plane is infinite).
+    """
+
+    height: float = 0.0
+    restitution: float = 0.4
+    friction: float = 0.5
+    half_size: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectSpec:
+    """One object of a scene, after ``copies`` are expanded.
+
+    Attributes:
+        name: object (USD prim) name; copies carry a ``_0000`` suffix.
+        key: where it came from in the file, e.g. ``"objects[2]"``.
+        mesh: rest mesh in its own frame, unscaled; shared between objects
+            using the same primitive or file.
+        material: deformation model and parameters.
+        position: where the mesh origin goes [m].
+        rotation: 3x3 rotation about the mesh origin.
+        scale: per-axis scale applied to the mesh first.
+        velocity: initial velocity [m/s].
+        angular_velocity: initial angular velocity about the centre of mass [rad/s].
+        mass: total mass [kg], or None when ``density`` is given.
+        density: [kg/m³], or None.
+        pinned: sorted indices of vertices that never move, or None.
+    """
+
+    name: str
+    key: str
+    mesh: TriMesh
+    material: Material
+    position: tuple[float, float, float]
+    rotation: np.ndarray
+    scale: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    angular_velocity: tuple[float, float, float]
+    mass: float | None
+    density: float | None
+    pinned: np.ndarray | None
+
+
+@dataclass(eq=False)
+class Scene:
+    """A validated scene: settings and the flat list of objects.
+
+    Attributes:
+        file: the scene file as named by the user (for messages), or ``"<scene>"``.
+        path: the scene file, or None for a scene parsed from a string.
+        simulation: the ``[simulation]`` settings.
+        ground: the ``[ground]`` settings, or None for no ground.
+        objects: every object, copies expanded, in file order.
+    """
+
+    file: str
+    path: Path | None
+    simulation: SimulationSettings
+    ground: GroundSettings | None
+    objects: list[ObjectSpec]
+
+    @property
+    def vertex_count(self) -> int:
+        """Total number of vertices (particles) of all objects."""
+        return sum(o.mesh.n_vertices for o in self.objects)
+
+    def build(self, device=None, precision: str | None = None) -> Model:
+        """Builds the batched :class:`Model`.
+
+        Args:
+            device: Warp device, e.g. ``"cpu"`` or ``"cuda:0"`` (default: Warp's default).
+            precision: ``"float32"`` or ``"float64"``; default the scene's.
+
+        Raises:
+            SceneError: the builder rejected an object (naming it).
+            ValueError: unknown precision.
+        """
+        precision = precision or self.simulation.precision
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        builder = ModelBuilder(gravity=self.simulation.gravity)
+        if self.ground is not None:
+            g = self.ground
+            builder.set_ground(g.height, g.restitution, g.friction)
+        for obj in self.objects:
+            try:
+                builder.add_object(
+                    obj.mesh.vertices,
+                    obj.mesh.faces,
+                    obj.material,
+                    mass=obj.mass,
+                    density=obj.density,
+                    position=obj.position,
+                    rotation=obj.rotation,
+                    scale=obj.scale,
+                    velocity=obj.velocity,
+                    angular_velocity=obj.angular_velocity,
+                    pinned=obj.pinned,
+                    name=obj.name,
+                )
+            except ValueError as exc:
+                raise SceneError(self.file, obj.key, str(exc)) from exc
+        try:
+            return builder.finalize(device=device, precision=precision)
+        except ValueError as exc:
+            raise SceneError(self.file, None, str(exc)) from exc
+
+    def make_solver(self, model: Model, **kwargs):
+        """A :class:`Solver` for ``model`` with this scene's substep and polar settings.
+
+        Args:
+            model: the model from :meth:`build`.
+            **kwargs: passed on to :class:`Solver` (e.g. ``threads``).
+        """
+        from .solver import Solver
+
+        s = self.simulation
+        kwargs.setdefault("polar", s.polar)
+        kwargs.setdefault("polar_iterations", s.polar_iterations)
+        return Solver(model, s.dt, **kwargs)
+
+    def ground_half_size(self) -> float:
+        """Half edge of the ground square to draw [m]: the given one, or one that fits the objects.
+
+        The fit covers every object's bounding sphere at its start position,
+        with room for bounces and slides.
+        """
+        if self.ground is not None and self.ground.half_size is not None:
+            return self.ground.half_size
+        radius: dict[tuple, float] = {}
+        reach = 0.0
+        for o in self.objects:
+            k = (id(o.mesh), o.scale)
+            if k not in radius:
+                radius[k] = float(np.linalg.norm(o.mesh.vertices * o.scale, axis=1).max())
+            reach = max(reach, abs(o.position[0]) + radius[k], abs(o.position[1]) + radius[k])
+        return 1.25 * reach + 1.0
+
+
+# ---------------------------------------------------------------------------
+# Loading
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Reads and validates a scene file.
+
+    Mesh files named in it are resolved relative to the scene file's folder.
+
+    Raises:
+        SceneError: the file cannot be read, is not TOML, or holds an
+            invalid value; the message names the file and the key.
+    """
+    file = os.fspath(path)
+    try:
+        data = Path(file).read_bytes()
+    except OSError as exc:
+        raise SceneError(file, None, f"cannot read scene file: {exc.strerror or exc}") from exc
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SceneError(file, None, f"not a UTF-8 text file ({exc.reason} at byte {exc.start})") from exc
+    return parse_scene(text, file=file, base_dir=Path(file).parent)
+
+
+def parse_scene(text: str, *, file: str = "<scene>", base_dir: str | os.PathLike | None = None) -> Scene:
+    """Validates scene TOML given as a string (see the module docstring for the keys).
+
+    Args:
+        text: the TOML document.
+        file: name used in error messages.
+        base_dir: folder that relative mesh paths start from (default: the
+            current folder).
+
+    Raises:
+        SceneError: invalid TOML or an invalid value.
+    """
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(file, None, f"invalid TOML: {exc}") from exc
+    reader = _Reader(file, Path(base_dir) if base_dir is not None else Path("."))
+    return reader.scene(data, Path(file) if file != "<scene>" else None)
+
+
+# ---------------------------------------------------------------------------
+# Validation helpers
+
+
+def _is_int(v: Any) -> bool:
+    # bool is an int subclass: `substeps = true` must not read as 1.
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _toml_type(v: Any) -> str:
+    if isinstance(v, bool):
+        return "boolean"
+    if isinstance(v, int):
+        return "integer"
+    if isinstance(v, float):
+        return "float"
+    if isinstance(v, str):
+        return "string"
+    if isinstance(v, list):
+        return "array"
+    if isinstance(v, dict):
+        return "table"
+    return "date/time"
+
+
+def _show(v: Any) -> str:
+    """A value as it would look in the TOML file, shortened."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else repr(v)
+    if isinstance(v, str):
+        text = '"' + v.replace('"', '\\"') + '"'
+    elif isinstance(v, list):
+        text = "[" + ", ".join(_show(x) for x in v) + "]"
+    elif isinstance(v, dict):
+        text = "{" + ", ".join(f"{k} = {_show(x)}" for k, x in v.items()) + "}"
+    else:
+        text = str(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _got(v: Any) -> str:
+    return f"got {_toml_type(v)} {_show(v)}"
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+def _euler_xyz_deg(angles) -> np.ndarray:
+    """R = Rz(c) Ry(b) Rx(a) for angles (a, b, c) [deg]: about fixed X, then Y, then Z."""
+    a, b, c = np.radians(angles)
+    ca, sa, cb, sb, cc, sc = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(c), math.sin(c)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]])
+    ry = np.array([[cb, 0.0, sb], [0.0, 1.0, 0.0], [-sb, 0.0, cb]])
+    rz = np.array([[cc, -sc, 0.0], [sc, cc, 0.0], [0.0, 0.0, 1.0]])
+    return rz @ ry @ rx
+
+
+def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n uniformly distributed rotation matrices [n, 3, 3]."""
+    # A normalised 4D Gaussian is a uniform unit quaternion; its sign is irrelevant.
+    q = rng.standard_normal((n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=1,
+    )
+
+
+class _Table:
+    """A TOML table being validated; knows its key path and its allowed keys."""
+
+    def __init__(self, reader: _Reader, data: Mapping[str, Any], path: str, allowed: Iterable[str]):
+        self.r = reader
+        self.data = data
+        self.path = path
+        allowed = tuple(allowed)
+        for k in data:
+            if k not in allowed:
+                close = difflib.get_close_matches(k, allowed, n=1)
+                hint = f"did you mean {close[0]!r}?" if close else f"allowed: {', '.join(allowed)}"
+                reader.fail(self.key(k), f"unknown key; {hint}")
+
+    def key(self, k: str) -> str:
+        return f"{self.path}.{k}" if self.path else k
+
+    def has(self, k: str) -> bool:
+        return k in self.data
+
+    def fail(self, k: str | None, message: str) -> NoReturn:
+        self.r.fail(self.key(k) if k else self.path, message)
+
+    def raw(self, k: str, default: Any = _MISSING) -> Any:
+        if k in self.data:
+            return self.data[k]
+        if default is _MISSING:
+            self.fail(k, "is required but missing")
+        return default
+
+    def number(self, k: str, default: Any = _MISSING, **bounds) -> float:
+        return self.r.number(self.key(k), self.raw(k, default), **bounds)
+
+    def integer(self, k: str, default: Any = _MISSING, ge: int | None = None) -> int:
+        v = self.raw(k, default)
+        if not _is_int(v):
+            self.fail(k, f"must be an integer, {_got(v)}")
+        if ge is not None and v < ge:
+            self.fail(k, f"must be >= {ge}, got {v}")
+        return int(v)
+
+    def string(self, k: str, default: Any = _MISSING, choices: Iterable[str] | None = None) -> str:
+        v = self.raw(k, default)
+        if not isinstance(v, str):
+            self.fail(k, f"must be a string, {_got(v)}")
+        if choices is not None and v not in choices:
+            self.fail(k, f"must be one of {', '.join(_show(c) for c in choices)}, got {_show(v)}")
+        return v
+
+    def boolean(self, k: str, default: Any = _MISSING) -> bool:
+        v = self.raw(k, default)
+        if not isinstance(v, bool):
+            self.fail(k, f"must be true or false, {_got(v)}")
+        return v
+
+    def vec3(self, k: str, default: Any = _MISSING, scalar_ok: bool = False, **bounds) -> tuple:
+        """Three numbers (or, with ``scalar_ok``, one number for all three)."""
+        v = self.raw(k, default)
+        if scalar_ok and _is_number(v):
+            x = self.r.number(self.key(k), v, **bounds)
+            return (x, x, x)
+        if not isinstance(v, list) or len(v) != 3:
+            what = "a number or an array of 3 numbers" if scalar_ok else "an array of 3 numbers"
+            self.fail(k, f"must be {what}, {_got(v)}")
+        return tuple(self.r.number(f"{self.key(k)}[{i}]", x, **bounds) for i, x in enumerate(v))
+
+    def table(self, k: str, allowed: Iterable[str]) -> _Table | None:
+        if k not in self.data:
+            return None
+        v = self.data[k]
+        if not isinstance(v, dict):
+            self.fail(k, f"must be a table, {_got(v)}")
+        return _Table(self.r, v, self.key(k), allowed)
+
+
+class _Reader:
+    """Validates one scene document; caches its meshes."""
+
+    def __init__(self, file: str, base_dir: Path):
+        self.file = file
+        self.base_dir = base_dir
+        self.meshes: dict[tuple, TriMesh] = {}
+
+    def fail(self, key: str | None, message: str) -> NoReturn:
+        raise SceneError(self.file, key, message)
+
+    def number(
+        self,
+        key: str,
+        v: Any,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        le: float | None = None,
+        unit: str = "",
+    ) -> float:
+        u = f" [{unit}]" if unit else ""
+        if not _is_number(v):
+            self.fail(key, f"must be a number{u}, {_got(v)}")
+        x = float(v)
+        if not math.isfinite(x):
+            self.fail(key, f"must be finite, got {_show(x)}")
+        if gt is not None and not x > gt:
+            self.fail(key, f"must be > {_fmt(gt)}{u}, got {_show(v)}")
+        if ge is not None and le is not None and not ge <= x <= le:
+            self.fail(key, f"must be in [{_fmt(ge)}, {_fmt(le)}], got {_show(v)}")
+        if ge is not None and not x >= ge:
+            self.fail(key, f"must be >= {_fmt(ge)}{u}, got {_show(v)}")
+        if le is not None and not x <= le:
+            self.fail(key, f"must be <= {_fmt(le)}{u}, got {_show(v)}")
+        return x
+
+    # -- tables ----------------------------------------------------------
+
+    def scene(self, data: dict, path: Path | None) -> Scene:
+        top = _Table(self, data, "", _TOP_KEYS)
+        sim_table = top.table("simulation", _SIMULATION_KEYS)
+        simulation = self.simulation(sim_table) if sim_table is not None else SimulationSettings()
+        ground_table = top.table("ground", _GROUND_KEYS)
+        ground = self.ground(ground_table) if ground_table is not None else None
+
+        entries = data.get("objects", _MISSING)
+        if entries is _MISSING:
+            self.fail("objects", "the scene has no objects; add at least one [[objects]] table")
+        if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+            self.fail("objects", f"must be an array of tables ([[objects]]), {_got(entries)}")
+        if not entries:
+            self.fail("objects", "the scene has no objects; add at least one [[objects]] table")
+        objects: list[ObjectSpec] = []
+        for index, entry in enumerate(entries):
+            objects.extend(self.objects(_Table(self, entry, f"objects[{index}]", _OBJECT_KEYS), index))
+            if len(objects) > MAX_OBJECTS:
+                self.fail(f"objects[{index}]", f"the scene has more than {MAX_OBJECTS} objects")
+        return Scene(file=self.file, path=path, simulation=simulation, ground=ground, objects=objects)
+
+    def simulation(self, t: _Table) -> SimulationSettings:
+        d = SimulationSettings()
+        return SimulationSettings(
+            fps=t.number("fps", d.fps, gt=0.0, unit="1/s"),
+            substeps=t.integer("substeps", d.substeps, ge=1),
+            frames=t.integer("frames", d.frames, ge=0),
+            gravity=t.vec3("gravity", list(d.gravity), unit="m/s²"),
+            precision=t.string("precision", d.precision, choices=tuple(PRECISIONS)),
+            polar=t.string("polar", d.polar, choices=POLAR_METHODS),
+            polar_iterations=t.integer("polar_iterations", d.polar_iterations, ge=1),
+        )
+
+    def ground(self, t: _Table) -> GroundSettings:
+        d = GroundSettings()
+        half = t.number("half_size", gt=0.0, unit="m") if t.has("half_size") else None
+        return GroundSettings(
+            height=t.number("height", d.height, unit="m"),
+            restitution=t.number("restitution", d.restitution, ge=0.0, le=1.0),
+            friction=t.number("friction", d.friction, ge=0.0),
+            half_size=half,
+        )
+
+    def objects(self, t: _Table, index: int) -> list[ObjectSpec]:
+        """The object(s) of one [[objects]] table: one, or its grid of copies."""
+        mesh, default_name = self.mesh(t)
+        name = t.string("name", default_name)
+        if not name.strip():
+            t.fail("name", "must not be empty")
+        position = t.vec3("position", [0.0, 0.0, 0.0], unit="m")
+        rotation = _euler_xyz_deg(t.vec3("rotation", [0.0, 0.0, 0.0], unit="deg"))
+        scale = t.vec3("scale", 1.0, scalar_ok=True, gt=0.0)
+        velocity = t.vec3("velocity", [0.0, 0.0, 0.0], unit="m/s")
+        angular_velocity = t.vec3("angular_velocity", [0.0, 0.0, 0.0], unit="rad/s")
+
+        if t.has("mass") and t.has("density"):
+            t.fail("density", "give mass or density, not both")
+        density = None
+        if t.has("density"):
+            density = t.number("density", gt=0.0, unit="kg/m³")
+            if not (mesh.is_watertight and mesh.volume > 0.0):
+                t.fail(
+                    "density",
+                    "needs a closed, outward-wound mesh to have a volume; this one is not, give mass instead",
+                )
+        mass = None if density is not None else t.number("mass", 1.0, gt=0.0, unit="kg")
+
+        material = self.material(t)
+        pinned = self.pinned(t, mesh, scale)
+
+        copies = t.table("copies", _COPIES_KEYS)
+        base = {
+            "key": t.path,
+            "mesh": mesh,
+            "material": material,
+            "scale": scale,
+            "velocity": velocity,
+            "angular_velocity": angular_velocity,
+            "mass": mass,
+            "density": density,
+            "pinned": pinned,
+        }
+        if copies is None:
+            return [ObjectSpec(name=name, position=position, rotation=rotation, **base)]
+
+        count = copies.raw("count")
+        if not (isinstance(count, list) and len(count) == 3):
+            copies.fail("count", f"must be an array of 3 integers [nx, ny, nz], {_got(count)}")
+        for i, c in enumerate(count):
+            if not _is_int(c) or c < 1:
+                self.fail(f"{copies.key('count')}[{i}]", f"must be an integer >= 1, {_got(c)}")
+        nx, ny, nz = count
+        n = nx * ny * nz
+        if n > MAX_OBJECTS:
+            copies.fail("count", f"{nx} x {ny} x {nz} = {n} copies is more than {MAX_OBJECTS}")
+        spacing = np.array(copies.vec3("spacing", scalar_ok=True, unit="m"))
+        jitter = np.array(copies.vec3("jitter", 0.0, scalar_ok=True, ge=0.0, unit="m"))
+        random_rotation = copies.boolean("random_rotation", False)
+        seed = copies.integer("seed", 0, ge=0)
+
+        rng = np.random.default_rng([seed, index])
+        # Both draws always happen, so that turning one feature on does not
+        # change the other's numbers.
+        offsets = rng.uniform(-1.0, 1.0, size=(n, 3)) * jitter
+        rotations = _random_rotations(rng, n) @ rotation if random_rotation else None
+        k, j, i = np.unravel_index(np.arange(n), (nz, ny, nx))
+        grid = np.stack([i, j, k], axis=1) * spacing + np.asarray(position) + offsets
+        width = max(4, len(str(n - 1)))
+        return [
+            ObjectSpec(
+                name=f"{name}_{c:0{width}d}",
+                position=tuple(float(p) for p in grid[c]),
+                rotation=rotation if rotations is None else rotations[c],
+                **base,
+            )
+            for c in range(n)
+        ]
+
+    def material(self, t: _Table) -> Material:
+        model = t.string("model", "linear", choices=tuple(MODEL_NAMES))
+        if t.has("stiffness") and t.has("alpha"):
+            t.fail("alpha", "give stiffness or alpha, not both")
+        stiffness = alpha = None
+        if t.has("alpha"):
+            alpha = t.number("alpha", gt=0.0)
+            if alpha > 1.0:
+                t.fail("alpha", f"must be in (0, 1], got {_show(t.raw('alpha'))}")
+        else:
+            stiffness = t.number("stiffness", DEFAULT_STIFFNESS, ge=0.0, unit="1/s²")
+        return Material(
+            model=model,
+            stiffness=stiffness,
+            alpha=alpha,
+            beta=t.number("beta", 0.5, ge=0.0, le=1.0),
+            damping=t.number("damping", 0.0, ge=0.0, unit="1/s"),
+        )
+
+    def pinned(self, t: _Table, mesh: TriMesh, scale: tuple) -> np.ndarray | None:
+        p = t.table("pinned", _PINNED_KEYS)
+        if p is None:
+            return None
+        n = mesh.n_vertices
+        if p.has("indices") and p.has("box"):
+            p.fail("box", "give indices or box, not both")
+        if p.has("indices"):
+            v = p.raw("indices")
+            if not isinstance(v, list) or not v:
+                p.fail("indices", f"must be a non-empty array of vertex indices, {_got(v)}")
+            for i, x in enumerate(v):
+                key = f"{p.key('indices')}[{i}]"
+                if not _is_int(x):
+                    self.fail(key, f"must be an integer vertex index, {_got(x)}")
+                if not 0 <= x < n:
+                    self.fail(key, f"vertex index {x} out of range 0..{n - 1} (the mesh has {n} vertices)")
+            return np.unique(np.asarray(v, dtype=np.int64))
+        if p.has("box"):
+            v = p.raw("box")
+            if not (isinstance(v, list) and len(v) == 2 and all(isinstance(c, list) for c in v)):
+                p.fail("box", f"must be two corners [[x0, y0, z0], [x1, y1, z1]], {_got(v)}")
+            corners = []
+            for c, corner in enumerate(v):
+                key = f"{p.key('box')}[{c}]"
+                if len(corner) != 3:
+                    self.fail(key, f"must be an array of 3 numbers [m], {_got(corner)}")
+                corners.append([self.number(f"{key}[{i}]", x, unit="m") for i, x in enumerate(corner)])
+            lo, hi = np.array(corners)
+            if np.any(lo > hi):
+                p.fail("box", "the first corner must be the minimum and the second the maximum")
+            local = mesh.vertices * np.asarray(scale)
+            # A hair of tolerance so that a box drawn exactly on a face of the
+            # mesh catches the vertices of that face despite round-off.
+            tol = 1e-9 * max(1.0, float(np.abs(local).max()))
+            inside = np.all((local >= lo - tol) & (local <= hi + tol), axis=1)
+            if not inside.any():
+                lo_v, hi_v = (
+                    ", ".join(f"{c:.3g}" for c in corner) for corner in (local.min(0), local.max(0))
+                )
+                span = f"[[{lo_v}], [{hi_v}]]"
+                p.fail("box", f"pins no vertex; the mesh (after scale, before rotation) spans {span}")
+            return np.flatnonzero(inside)
+        p.fail(None, "give indices = [...] or box = [[x0, y0, z0], [x1, y1, z1]]")
+
+    def mesh(self, t: _Table) -> tuple[TriMesh, str]:
+        """The object's mesh (cached per primitive or file) and its default name."""
+        spec = t.raw("mesh")
+        key = t.key("mesh")
+        if not isinstance(spec, dict):
+            self.fail(
+                key, f'must be a table, e.g. {{ primitive = "icosphere" }} or {{ path = ... }}, {_got(spec)}'
+            )
+        if "primitive" in spec and "path" in spec:
+            self.fail(f"{key}.path", "give primitive or path, not both")
+        if "path" in spec:
+            _Table(self, spec, key, ("path",))
+            raw = spec["path"]
+            if not isinstance(raw, str) or not raw:
+                self.fail(f"{key}.path", f"must be a file path string, {_got(raw)}")
+            file = (self.base_dir / Path(raw).expanduser()).resolve()
+            cache_key = ("path", str(file))
+            if cache_key not in self.meshes:
+                try:
+                    self.meshes[cache_key] = load_mesh(file)
+                except MeshError as exc:
+                    self.fail(f"{key}.path", str(exc))
+            return self.meshes[cache_key], file.stem
+        if "primitive" not in spec:
+            self.fail(key, 'give primitive = "icosphere" (or another primitive) or path = "file.obj"')
+        kind = spec["primitive"]
+        if not isinstance(kind, str) or kind not in PRIMITIVES:
+            self.fail(
+                f"{key}.primitive",
+                f"must be one of {', '.join(_show(k) for k in PRIMITIVES)}, got {_show(kind)}",
+            )
+        params = PRIMITIVES[kind]
+        _Table(self, spec, key, ("primitive", *params))
+        values = {
+            name: self.primitive_param(f"{key}.{name}", spec.get(name, p.default), p)
+            for name, p in params.items()
+        }
+        cache_key = (kind, tuple(values.items()))
+        if cache_key not in self.meshes:
+            try:
+                self.meshes[cache_key] = make_primitive(kind, **values)
+            except MeshError as exc:
+                self.fail(key, str(exc))
+        return self.meshes[cache_key], kind
+
+    def primitive_param(self, key: str, v: Any, p: Param) -> Any:
+        """One primitive parameter, checked against its :class:`Param` (hashable result)."""
+
+        def count(k: str, x: Any) -> int:
+            bound = f"in [{p.minimum}, {p.maximum}]" if p.maximum is not None else f">= {p.minimum}"
+            if not _is_int(x) or x < p.minimum or (p.maximum is not None and x > p.maximum):
+                self.fail(k, f"must be an integer {bound}, {_got(x)}")
+            return int(x)
+
+        if p.kind == "length":
+            return self.number(key, v, gt=0.0, unit="m")
+        if p.kind == "count":
+            return count(key, v)
+        if p.kind == "count3" and _is_int(v):
+            return (count(key, v),) * 3
+        if not (isinstance(v, (list, tuple)) and len(v) == 3):
+            what = (
+                "an integer or an array of 3 integers" if p.kind == "count3" else "an array of 3 numbers [m]"
+            )
+            self.fail(key, f"must be {what}, {_got(v)}")
+        if p.kind == "count3":
+            return tuple(count(f"{key}[{i}]", x) for i, x in enumerate(v))
+        return tuple(self.number(f"{key}[{i}]", x, gt=0.0, unit="m") for i, x in enumerate(v))

@@ -1,0 +1,94 @@
+"""The shipped scene files: each runs on the CPU and writes a sound USD animation.
+
+Also guards the tuning of the demos: after their default frames, the objects
+of the small scenes are back near their rest shapes (not sagging or turned
+inside out), and none is below the ground.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom
+
+from shapematch_warp.run import run_scene
+from shapematch_warp.scene import load_scene
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+
+# Frames each test run writes after frame 0: a few, to stay fast.
+FRAMES = {"three_shapes": 8, "models_compared": 8, "many_bouncing": 3}
+
+
+def test_every_shipped_scene_is_covered():
+    assert {p.stem for p in SCENES.glob("*.toml")} == set(FRAMES)
+
+
+@pytest.mark.parametrize("name", sorted(FRAMES))
+def test_scene_writes_a_sound_animation(tmp_path, name):
+    scene = load_scene(SCENES / f"{name}.toml")
+    frames = FRAMES[name]
+    out = tmp_path / f"{name}.usd"
+    summary = run_scene(scene, out, frames=frames, device="cpu")
+    assert summary.output == out and summary.frames == frames
+    assert summary.objects == len(scene.objects) and summary.vertices == scene.vertex_count
+
+    stage = Usd.Stage.Open(str(out))
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0, frames)
+    assert stage.GetTimeCodesPerSecond() == scene.simulation.fps
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
+    world = stage.GetPrimAtPath("/World")
+    meshes = [UsdGeom.Mesh(p) for p in world.GetChildren() if p.IsA(UsdGeom.Mesh)]
+    ground = [m for m in meshes if m.GetPrim().GetName() == "Ground"]
+    bodies = [m for m in meshes if m.GetPrim().GetName() != "Ground"]
+    assert len(ground) == (scene.ground is not None)
+    # One prim per object, in order, with the object's mesh.
+    assert len(bodies) == len(scene.objects)
+    assert [m.GetPrim().GetName() for m in bodies] == [o.name for o in scene.objects]
+    height = scene.ground.height if scene.ground is not None else -np.inf
+    for mesh, obj in zip(bodies, scene.objects, strict=True):
+        points = mesh.GetPointsAttr()
+        assert points.GetTimeSamples() == list(range(frames + 1))
+        assert len(mesh.GetFaceVertexIndicesAttr().Get()) == 3 * obj.mesh.n_faces
+        x = np.stack([np.asarray(points.Get(t)) for t in range(frames + 1)])
+        assert x.shape == (frames + 1, obj.mesh.n_vertices, 3)
+        assert np.all(np.isfinite(x)), obj.name
+        assert x[..., 2].min() >= height - 1e-5, obj.name
+
+
+def test_many_bouncing_is_many_and_varied():
+    scene = load_scene(SCENES / "many_bouncing.toml")
+    assert len(scene.objects) >= 1000
+    assert len({id(o.mesh) for o in scene.objects}) >= 3
+    assert len({o.material.model for o in scene.objects}) >= 2
+    assert len({o.name for o in scene.objects}) == len(scene.objects)
+
+
+@pytest.mark.parametrize("name", ["three_shapes", "models_compared"])
+def test_objects_keep_their_shape_after_the_default_run(name):
+    """At the end of the run, every object is within 10% of its size of a rigid copy of its rest shape."""
+    scene = load_scene(SCENES / f"{name}.toml")
+    model = scene.build(device="cpu")
+    solver = scene.make_solver(model)
+    try:
+        state = model.state()
+        for _ in range(scene.simulation.frames):
+            solver.advance(state, scene.simulation.substeps)
+        x = state.x.numpy().astype(np.float64)
+    finally:
+        solver.close()
+    starts = model.host_object_vertex_start
+    assert x[:, 2].min() >= scene.ground.height - 1e-5
+    for k, obj in enumerate(scene.objects):
+        rest = obj.mesh.vertices * obj.scale
+        a = rest - rest.mean(axis=0)
+        b = x[starts[k] : starts[k + 1]]
+        b = b - b.mean(axis=0)
+        # Best rotation onto the current shape (Kabsch), then the worst vertex's distance.
+        u, _, vt = np.linalg.svd(b.T @ a)
+        u[:, -1] *= np.sign(np.linalg.det(u @ vt))
+        deviation = np.linalg.norm(b - a @ (u @ vt).T, axis=1).max()
+        size = np.ptp(rest, axis=0).max()
+        assert deviation < 0.1 * size, f"{obj.name}: {deviation / size:.3f} of its size off its rest shape"
