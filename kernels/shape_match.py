@@ -7,7 +7,7 @@ one group; clusters are overlapping groups, §4.4):
 
 1. per group, one pass over its vertices sums the mass-weighted offsets
    from a reference vertex r: the centroid c and A_pq (and the quadratic
-   Ã_pq) come out of that single pass, because Σ m q = 0;
+   Ã_pq) come out of that single pass;
 2. per group, the polar rotation R of A_pq and the goal map T (rigid: R;
    linear: β A + (1-β) R; quadratic: β Ã + (1-β) [R 0 0]), and the
    plastic update of the group's rest shape (§4.5) where a scene uses it;
@@ -25,6 +25,10 @@ kernel per feature set.
 
 Quadratic coordinates are q~ = [x, y, z, s x², s y², s z², s xy, s yz, s zx]
 with s = 1/L, L the group's rest size, so that every entry is in metres.
+Goals are centred, g = c + T (q~ - mean q~) with Ã_qq the centred moment
+Σ m (q~ - mean)(q~ - mean)ᵀ: then Σ m (g - x) = 0 for every model, and the
+quadratic goals add no momentum (uncentred q~, whose squares have a
+positive mean, would move the goals' centroid away from c).
 """
 
 import functools
@@ -40,6 +44,11 @@ from .types import MODEL_LINEAR, MODEL_QUADRATIC, types_for
 # inverted) to be volume normalised by cbrt(det A): the goal falls back to
 # the rotation. 1e-2 bounds the normalisation's stretch at 1/cbrt(1e-2) ≈ 4.6.
 DET_EPS = 1.0e-2
+# Largest stretch of the volume-normalised fit, as an RMS singular value: the
+# normalisation A / cbrt(det A) blows a crushed fit (det A just above
+# DET_EPS) up by up to 4.6x, and without a limit that overshoot feeds
+# energy into the linear modes until the object oscillates without end.
+STRETCH_MAX = 2.0
 
 
 @dataclass(frozen=True)
@@ -55,6 +64,10 @@ class StepFeatures:
         polar_iterations: iterations of the ``"iterative"`` method.
         clusters: some object is matched as several overlapping groups.
         plasticity: some object is plastic.
+        accumulate64: with float32 storage, compute the sums, goal maps and
+            vertex updates in float64 and round once on store. A resting
+            float32 object otherwise drifts: its rounding is the same every
+            substep, a steady push that nothing pulls back.
         diagnostics: write per-group centroid, A_pq, rotation, goal map and
             per-vertex goals (for tests and tools; off in production).
     """
@@ -67,6 +80,7 @@ class StepFeatures:
     polar_iterations: int = 4
     clusters: bool = False
     plasticity: bool = False
+    accumulate64: bool = True
     diagnostics: bool = False
 
 
@@ -130,6 +144,11 @@ def quadratic_funcs(scalar):
     return squares, cross_terms, join39, block39, quad_lift
 
 
+def compute_scalar(storage, features: StepFeatures):
+    """Scalar type of a step kernel's arithmetic (and of its scalar parameters)."""
+    return wp.float64 if features.accumulate64 else storage
+
+
 @functools.cache
 def step_kernel(scalar, features: StepFeatures):
     """Returns the fused substep kernel for one precision and feature set.
@@ -138,17 +157,39 @@ def step_kernel(scalar, features: StepFeatures):
     ``object_offset`` = its first object; it updates the state in place
     (each thread owns its object's vertices and groups).
     """
+    f = features
+    # Arrays are stored in `storage` precision (st), arithmetic is in
+    # `scalar` precision (t): float64 when accumulating float32 in float64.
+    storage = scalar
+    scalar = compute_scalar(storage, features)
+    st = types_for(storage)
     t = types_for(scalar)
     vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
-    f = features
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
     ground = ground_response_func(scalar)
     squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
 
     @wp.func
     def accumulate(
-        md: vec3, q: vec3, s: scalar, is_quad: bool, sum_md: vec3, apq: mat33, apq_sq: mat33, apq_x: mat33
+        m: scalar,
+        d: vec3,
+        q: vec3,
+        s: scalar,
+        is_quad: bool,
+        sum_m: scalar,
+        sum_mq: vec3,
+        sum_md: vec3,
+        apq: mat33,
+        apq_sq: mat33,
+        apq_x: mat33,
     ):
+        # Σ m and Σ m q are summed here, in the kernel's own rounding, rather
+        # than taken from the host: float32 rounding of the masses and rest
+        # offsets would otherwise bias the centroid the same way every step
+        # and make a resting object drift.
+        md = m * d
+        sum_m += m
+        sum_mq += m * q
         sum_md += md
         apq += wp.outer(md, q)
         if wp.static(f.quadratic):
@@ -157,15 +198,30 @@ def step_kernel(scalar, features: StepFeatures):
                 # mat33 code is much faster than generic 3x9 matrices.
                 apq_sq += wp.outer(md, squares(q, s))
                 apq_x += wp.outer(md, cross_terms(q, s))
-        return sum_md, apq, apq_sq, apq_x
+        return sum_m, sum_mq, sum_md, apq, apq_sq, apq_x
 
     @wp.func
     def goal_offset(q: vec3, s: scalar, is_quad: bool, TL: mat33, TS: mat33, TX: mat33) -> vec3:
+        # T q~ without the mean of q~, which the centroid term holds.
         gq = TL * q
         if wp.static(f.quadratic):
             if is_quad:
                 gq += TS * squares(q, s) + TX * cross_terms(q, s)
         return gq
+
+    @wp.func
+    def volume_normalised(A: mat33, R: mat33):
+        # A / cbrt(det A), stretch-limited; R where A is (nearly) singular or
+        # inverted. Returns (A', True) or (R, False).
+        det = wp.determinant(A)
+        if det <= scalar(DET_EPS):
+            return R, False
+        An = A * (scalar(1.0) / wp.cbrt(det))
+        n2 = wp.ddot(An, An)
+        lim = scalar(3.0 * STRETCH_MAX * STRETCH_MAX)
+        if n2 > lim:
+            An = An * wp.sqrt(lim / n2)
+        return An, True
 
     @wp.func
     def match_group(
@@ -175,40 +231,48 @@ def step_kernel(scalar, features: StepFeatures):
         beta: scalar,
         h: scalar,
         plastic: vec3,
-        mass: scalar,
+        sum_m: scalar,
+        sum_mq: vec3,
         sum_md: vec3,
         apq: mat33,
         apq_sq: mat33,
         apq_x: mat33,
         Sp: mat33,
-        group_aqq_inv: wp.array(dtype=mat33),
-        group_aqq_inv_quad: wp.array(dtype=mat99),
-        group_mq_quad: wp.array(dtype=vec9),
-        group_rotation: wp.array(dtype=quat),
-        group_plastic: wp.array(dtype=mat33),
-        diag_apq: wp.array(dtype=mat39),
-        diag_rotation: wp.array(dtype=mat33),
-        diag_transform: wp.array(dtype=mat39),
+        group_aqq_inv: wp.array(dtype=st.mat33),
+        group_aqq_inv_quad: wp.array(dtype=st.mat99),
+        group_quad_mean: wp.array(dtype=st.vec9),
+        group_rotation: wp.array(dtype=st.quat),
+        group_plastic: wp.array(dtype=st.mat33),
+        diag_apq: wp.array(dtype=st.mat39),
+        diag_rotation: wp.array(dtype=st.mat33),
+        diag_transform: wp.array(dtype=st.mat39),
     ):
         # The goal map of group g from its sums (taken with the plastic rest
-        # offsets): returns the centroid shift from the reference vertex and
-        # the blocks TL, TS, TX of T.
-        shift = sum_md / mass
+        # offsets): returns the centroid relative to the reference vertex,
+        # T mean(q~), and the blocks TL, TS, TX of T.
+        shift = sum_md / sum_m
+        q_mean = sum_mq / sum_m
+        sq_mean = vec3(scalar(0.0))
+        cr_mean = vec3(scalar(0.0))
+        # A_pq = Σ m (x - c)(q - mean q)ᵀ from the sums relative to r.
+        apq = apq - wp.outer(sum_md, q_mean)
         apq_quad = mat39(scalar(0.0))
         if wp.static(f.quadratic):
             if is_quad:
-                mq = group_mq_quad[g]
+                mean = vec9(group_quad_mean[g])
                 if wp.static(f.plasticity):
-                    mq = quad_lift(Sp) * mq
-                # Σ m q~ has non-zero quadratic entries: remove the centroid term.
-                apq_quad = join39(apq, apq_sq, apq_x) - wp.outer(shift, mq)
-                apq = block39(apq_quad, 0)
+                    mean = quad_lift(Sp) * mean
+                sq_mean = vec3(mean[3], mean[4], mean[5])
+                cr_mean = vec3(mean[6], mean[7], mean[8])
+                apq_sq = apq_sq - wp.outer(sum_md, sq_mean)
+                apq_x = apq_x - wp.outer(sum_md, cr_mean)
+                apq_quad = join39(apq, apq_sq, apq_x)
 
-        R, q_rot = polar(apq, group_rotation[g])
-        group_rotation[g] = q_rot
+        R, q_rot = polar(apq, quat(group_rotation[g]))
+        group_rotation[g] = st.quat(q_rot)
 
         # The plastic rest shape S_p q has A_qq = S_p A_qq0 S_pᵀ.
-        aqq_inv = group_aqq_inv[g]
+        aqq_inv = mat33(group_aqq_inv[g])
         Sp_inv = mat33(scalar(0.0))
         if wp.static(f.plasticity):
             Sp_inv = wp.inverse(Sp)
@@ -219,16 +283,11 @@ def step_kernel(scalar, features: StepFeatures):
         TX = mat33(scalar(0.0))
         if wp.static(f.linear):
             if model == MODEL_LINEAR:
-                A = apq * aqq_inv
-                det = wp.determinant(A)
-                if det > scalar(DET_EPS):
-                    A = A * (scalar(1.0) / wp.pow(det, scalar(1.0 / 3.0)))
-                else:
-                    A = R
+                A, ok = volume_normalised(apq * aqq_inv, R)
                 TL = beta * A + (scalar(1.0) - beta) * R
         if wp.static(f.quadratic):
             if is_quad:
-                aqq_inv_quad = group_aqq_inv_quad[g]
+                aqq_inv_quad = mat99(group_aqq_inv_quad[g])
                 if wp.static(f.plasticity):
                     K_inv = quad_lift(Sp_inv)
                     aqq_inv_quad = wp.transpose(K_inv) * aqq_inv_quad * K_inv
@@ -236,11 +295,8 @@ def step_kernel(scalar, features: StepFeatures):
                 L = block39(A_quad, 0)
                 AS = block39(A_quad, 1)
                 AX = block39(A_quad, 2)
-                det = wp.determinant(L)
-                if det > scalar(DET_EPS):
-                    L = L * (scalar(1.0) / wp.pow(det, scalar(1.0 / 3.0)))
-                else:
-                    L = R
+                L, ok = volume_normalised(L, R)
+                if not ok:
                     AS = mat33(scalar(0.0))
                     AX = mat33(scalar(0.0))
                 TL = beta * L + (scalar(1.0) - beta) * R
@@ -264,16 +320,19 @@ def step_kernel(scalar, features: StepFeatures):
                         Sp_new = I + (max_ / dev) * (Sp_new - I)
                     det_p = wp.determinant(Sp_new)
                     if det_p > scalar(DET_EPS):
-                        group_plastic[g] = Sp_new * (scalar(1.0) / wp.pow(det_p, scalar(1.0 / 3.0)))
+                        group_plastic[g] = st.mat33(Sp_new * (scalar(1.0) / wp.cbrt(det_p)))
 
         if wp.static(f.diagnostics):
-            diag_rotation[g] = R
+            diag_rotation[g] = st.mat33(R)
             if is_quad:
-                diag_apq[g] = apq_quad
+                diag_apq[g] = st.mat39(apq_quad)
             else:
-                diag_apq[g] = join39(apq, mat33(scalar(0.0)), mat33(scalar(0.0)))
-            diag_transform[g] = join39(TL, TS, TX)
-        return shift, TL, TS, TX
+                diag_apq[g] = st.mat39(join39(apq, mat33(scalar(0.0)), mat33(scalar(0.0))))
+            diag_transform[g] = st.mat39(join39(TL, TS, TX))
+        # Centred goals g = c + T (q~ - mean q~): Σ m (g - x) = 0, so the
+        # goals add no momentum. t0 = T mean(q~) comes off the centroid.
+        t0 = TL * q_mean + TS * sq_mean + TX * cr_mean
+        return shift, t0, TL, TS, TX
 
     @wp.func
     def integrate(
@@ -288,24 +347,24 @@ def step_kernel(scalar, features: StepFeatures):
         ground_restitution: scalar,
         ground_friction: scalar,
         bounce_speed: scalar,
-        x: wp.array(dtype=vec3),
-        v: wp.array(dtype=vec3),
-        diag_goal: wp.array(dtype=vec3),
+        x: wp.array(dtype=st.vec3),
+        v: wp.array(dtype=st.vec3),
+        diag_goal: wp.array(dtype=st.vec3),
     ):
         # Moves vertex i towards its goal x[i] + d.
-        xi = x[i]
+        xi = vec3(x[i])
         if wp.static(f.diagnostics):
-            diag_goal[i] = xi + d
+            diag_goal[i] = st.vec3(xi + d)
         if wp.static(f.pins):
             if vertex_pinned[i] != wp.uint8(0):
-                v[i] = vec3(scalar(0.0))
+                v[i] = st.vec3(storage(0.0))
                 return
-        vi = keep * v[i] + ah * d + hg
+        vi = keep * vec3(v[i]) + ah * d + hg
         xn = xi + h * vi
         if wp.static(f.ground):
             xn, vi = ground(xn, vi, ground_height, ground_restitution, ground_friction, bounce_speed)
-        x[i] = xn
-        v[i] = vi
+        x[i] = st.vec3(xn)
+        v[i] = st.vec3(vi)
 
     @wp.kernel(enable_backward=False, module="unique")
     def shape_match_step(
@@ -313,20 +372,19 @@ def step_kernel(scalar, features: StepFeatures):
         object_vertex_start: wp.array(dtype=wp.int32),
         object_group_start: wp.array(dtype=wp.int32),
         object_model: wp.array(dtype=wp.int32),
-        object_beta: wp.array(dtype=scalar),
-        object_plastic: wp.array(dtype=vec3),
+        object_beta: wp.array(dtype=st.scalar),
+        object_plastic: wp.array(dtype=st.vec3),
         group_member_start: wp.array(dtype=wp.int32),
         group_members: wp.array(dtype=wp.int32),
-        group_rest_center: wp.array(dtype=vec3),
-        group_mass: wp.array(dtype=scalar),
-        group_aqq_inv: wp.array(dtype=mat33),
-        group_aqq_inv_quad: wp.array(dtype=mat99),
-        group_quad_inv_size: wp.array(dtype=scalar),
-        group_mq_quad: wp.array(dtype=vec9),
-        vertex_rest: wp.array(dtype=vec3),
-        vertex_mass: wp.array(dtype=scalar),
+        group_rest_center: wp.array(dtype=st.vec3),
+        group_aqq_inv: wp.array(dtype=st.mat33),
+        group_aqq_inv_quad: wp.array(dtype=st.mat99),
+        group_quad_inv_size: wp.array(dtype=st.scalar),
+        group_quad_mean: wp.array(dtype=st.vec9),
+        vertex_rest: wp.array(dtype=st.vec3),
+        vertex_mass: wp.array(dtype=st.scalar),
         vertex_pinned: wp.array(dtype=wp.uint8),
-        vertex_inv_group_count: wp.array(dtype=scalar),
+        vertex_inv_group_count: wp.array(dtype=st.scalar),
         gravity: vec3,
         ground_height: scalar,
         ground_restitution: scalar,
@@ -334,22 +392,22 @@ def step_kernel(scalar, features: StepFeatures):
         # Step:
         object_offset: int,
         h: scalar,
-        object_alpha: wp.array(dtype=scalar),
-        object_keep: wp.array(dtype=scalar),
+        object_alpha: wp.array(dtype=st.scalar),
+        object_keep: wp.array(dtype=st.scalar),
         bounce_speed: scalar,
         # State in/out:
-        x: wp.array(dtype=vec3),
-        v: wp.array(dtype=vec3),
-        group_rotation: wp.array(dtype=quat),
-        group_plastic: wp.array(dtype=mat33),
+        x: wp.array(dtype=st.vec3),
+        v: wp.array(dtype=st.vec3),
+        group_rotation: wp.array(dtype=st.quat),
+        group_plastic: wp.array(dtype=st.mat33),
         # Scratch:
         vertex_goal_sum: wp.array(dtype=vec3),
         # Diagnostics out:
-        diag_centroid: wp.array(dtype=vec3),
-        diag_apq: wp.array(dtype=mat39),
-        diag_rotation: wp.array(dtype=mat33),
-        diag_transform: wp.array(dtype=mat39),
-        diag_goal: wp.array(dtype=vec3),
+        diag_centroid: wp.array(dtype=st.vec3),
+        diag_apq: wp.array(dtype=st.mat39),
+        diag_rotation: wp.array(dtype=st.mat33),
+        diag_transform: wp.array(dtype=st.mat39),
+        diag_goal: wp.array(dtype=st.vec3),
     ):
         o = wp.tid() + object_offset
         start = object_vertex_start[o]
@@ -357,15 +415,15 @@ def step_kernel(scalar, features: StepFeatures):
         g0 = object_group_start[o]
         g1 = object_group_start[o + 1]
         model = object_model[o]
-        beta = object_beta[o]
+        beta = scalar(object_beta[o])
         is_quad = False
         if wp.static(f.quadratic):
             is_quad = model == MODEL_QUADRATIC
         plastic = vec3(scalar(0.0))
         if wp.static(f.plasticity):
-            plastic = object_plastic[o]
-        ah = object_alpha[o] / h
-        keep = object_keep[o]
+            plastic = vec3(object_plastic[o])
+        ah = scalar(object_alpha[o]) / h
+        keep = scalar(object_keep[o])
         hg = h * gravity
         Sp = wp.identity(3, dtype=scalar)
 
@@ -378,35 +436,48 @@ def step_kernel(scalar, features: StepFeatures):
             # from the origin.
             g = g0
             if wp.static(f.plasticity):
-                Sp = group_plastic[g]
-            s = group_quad_inv_size[g]
-            r = x[start]
+                Sp = mat33(group_plastic[g])
+            s = scalar(group_quad_inv_size[g])
+            r = vec3(x[start])
+            sum_m = scalar(0.0)
+            sum_mq = vec3(scalar(0.0))
             sum_md = vec3(scalar(0.0))
             apq = mat33(scalar(0.0))
             apq_sq = mat33(scalar(0.0))
             apq_x = mat33(scalar(0.0))
             for i in range(start, end):
-                q = vertex_rest[i]
+                q = vec3(vertex_rest[i])
                 if wp.static(f.plasticity):
                     q = Sp * q
-                sum_md, apq, apq_sq, apq_x = accumulate(
-                    vertex_mass[i] * (x[i] - r), q, s, is_quad, sum_md, apq, apq_sq, apq_x
+                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x = accumulate(
+                    scalar(vertex_mass[i]),
+                    vec3(x[i]) - r,
+                    q,
+                    s,
+                    is_quad,
+                    sum_m,
+                    sum_mq,
+                    sum_md,
+                    apq,
+                    apq_sq,
+                    apq_x,
                 )
-            shift, TL, TS, TX = match_group(
-                g, model, is_quad, beta, h, plastic, group_mass[g], sum_md, apq, apq_sq, apq_x, Sp,
-                group_aqq_inv, group_aqq_inv_quad, group_mq_quad, group_rotation, group_plastic,
+            shift, t0, TL, TS, TX = match_group(
+                g, model, is_quad, beta, h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
+                group_aqq_inv, group_aqq_inv_quad, group_quad_mean, group_rotation, group_plastic,
                 diag_apq, diag_rotation, diag_transform,
             )  # fmt: skip
             c = r + shift
             if wp.static(f.diagnostics):
-                diag_centroid[g] = c
+                diag_centroid[g] = st.vec3(c)
+            c = c - t0
             for i in range(start, end):
-                q = vertex_rest[i]
+                q = vec3(vertex_rest[i])
                 if wp.static(f.plasticity):
                     q = Sp * q
                 # (c - x) + T q rather than (T q + c) - x: c and x are both
                 # far from the origin, their difference is exact, T q small.
-                d = (c - x[i]) + goal_offset(q, s, is_quad, TL, TS, TX)
+                d = (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
                 integrate(
                     i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
                     ground_friction, bounce_speed, x, v, diag_goal,
@@ -418,42 +489,55 @@ def step_kernel(scalar, features: StepFeatures):
                 # moves only once all are in.
                 for g in range(g0, g1):
                     if wp.static(f.plasticity):
-                        Sp = group_plastic[g]
-                    s = group_quad_inv_size[g]
+                        Sp = mat33(group_plastic[g])
+                    s = scalar(group_quad_inv_size[g])
                     m0 = group_member_start[g]
                     m1 = group_member_start[g + 1]
-                    qc = group_rest_center[g]
-                    r = x[group_members[m0]]
+                    qc = vec3(group_rest_center[g])
+                    r = vec3(x[group_members[m0]])
+                    sum_m = scalar(0.0)
+                    sum_mq = vec3(scalar(0.0))
                     sum_md = vec3(scalar(0.0))
                     apq = mat33(scalar(0.0))
                     apq_sq = mat33(scalar(0.0))
                     apq_x = mat33(scalar(0.0))
                     for k in range(m0, m1):
                         i = group_members[k]
-                        q = vertex_rest[i] - qc
+                        q = vec3(vertex_rest[i]) - qc
                         if wp.static(f.plasticity):
                             q = Sp * q
-                        sum_md, apq, apq_sq, apq_x = accumulate(
-                            vertex_mass[i] * (x[i] - r), q, s, is_quad, sum_md, apq, apq_sq, apq_x
+                        sum_m, sum_mq, sum_md, apq, apq_sq, apq_x = accumulate(
+                            scalar(vertex_mass[i]),
+                            vec3(x[i]) - r,
+                            q,
+                            s,
+                            is_quad,
+                            sum_m,
+                            sum_mq,
+                            sum_md,
+                            apq,
+                            apq_sq,
+                            apq_x,
                         )
-                    shift, TL, TS, TX = match_group(
-                        g, model, is_quad, beta, h, plastic, group_mass[g], sum_md, apq, apq_sq, apq_x, Sp,
-                        group_aqq_inv, group_aqq_inv_quad, group_mq_quad, group_rotation, group_plastic,
+                    shift, t0, TL, TS, TX = match_group(
+                        g, model, is_quad, beta, h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
+                        group_aqq_inv, group_aqq_inv_quad, group_quad_mean, group_rotation, group_plastic,
                         diag_apq, diag_rotation, diag_transform,
                     )  # fmt: skip
                     c = r + shift
                     if wp.static(f.diagnostics):
-                        diag_centroid[g] = c
+                        diag_centroid[g] = st.vec3(c)
+                    c = c - t0
                     for k in range(m0, m1):
                         i = group_members[k]
-                        q = vertex_rest[i] - qc
+                        q = vec3(vertex_rest[i]) - qc
                         if wp.static(f.plasticity):
                             q = Sp * q
-                        vertex_goal_sum[i] += (c - x[i]) + goal_offset(q, s, is_quad, TL, TS, TX)
+                        vertex_goal_sum[i] += (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
                 for i in range(start, end):
                     # The mean of the groups' goals keeps the effective alpha
                     # <= 1 (a sum would not).
-                    d = vertex_goal_sum[i] * vertex_inv_group_count[i]
+                    d = vertex_goal_sum[i] * scalar(vertex_inv_group_count[i])
                     vertex_goal_sum[i] = vec3(scalar(0.0))
                     integrate(
                         i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,

@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy baseline (slow)")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
     args = p.parse_args(argv)
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     if args.device:
         wp.set_device(args.device)
     big, small = (1000, 10000) if not args.quick else (20, 50)

@@ -25,6 +25,11 @@ PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
 # (or no quadratic mode) in that direction, and a pseudo-inverse maps it to
 # zero instead of amplifying round-off.
 PINV_RTOL = 1.0e-9
+# The quadratic modes of a group are dropped below this fraction of its
+# largest linear moment: a small cluster (a cap of a few vertices) has
+# quadratic modes that barely exist, and inverting them would amplify
+# round-off into goals far off the shape.
+QUAD_PINV_RTOL = 1.0e-2
 
 
 @dataclass(frozen=True)
@@ -57,7 +62,7 @@ class Material:
         if self.stiffness is not None and self.alpha is not None:
             raise ValueError("give stiffness or alpha, not both")
         if self.stiffness is None and self.alpha is None:
-            object.__setattr__(self, "stiffness", 400.0)
+            object.__setattr__(self, "stiffness", 1.0e4)
         if self.stiffness is not None and not (math.isfinite(self.stiffness) and self.stiffness >= 0.0):
             raise ValueError(f"stiffness must be finite and >= 0 [1/s²], got {self.stiffness}")
         if self.alpha is not None and not (math.isfinite(self.alpha) and 0.0 < self.alpha <= 1.0):
@@ -137,7 +142,7 @@ class _Group:
     mass: float  # mass fraction of the object, (0, 1] (more than 1 in total with overlaps)
     aqq_inv: np.ndarray  # (Σ w q qᵀ)⁻¹ [1/m²], [3, 3]
     aqq_inv_quad: np.ndarray  # (Σ w q~ q~ᵀ)⁻¹, [9, 9]
-    mq_quad: np.ndarray  # Σ w q~, [9]
+    quad_mean: np.ndarray  # mass-weighted mean of q~ over the group, [9]
     size: float  # RMS radius sqrt(tr Σ w q qᵀ / Σ w) [m]; q~ uses q²/size
 
 
@@ -165,11 +170,17 @@ def quad_coords(q: np.ndarray, inv_size: float) -> np.ndarray:
     return np.stack([x, y, z, x * x * s, y * y * s, z * z * s, x * y * s, y * z * s, z * x * s], axis=1)
 
 
-def _pinv_sym(a: np.ndarray) -> np.ndarray:
-    """Pseudo-inverse of a symmetric positive semi-definite matrix, small modes dropped."""
+def _pinv_sym(a: np.ndarray, floor: float | None = None) -> np.ndarray:
+    """Pseudo-inverse of a symmetric positive semi-definite matrix.
+
+    Eigenvalues below ``floor`` (default: PINV_RTOL times the largest) are dropped.
+    """
     lam, vec = np.linalg.eigh(a)
     top = lam.max(initial=0.0)
-    inv = np.where(lam > PINV_RTOL * top, 1.0 / np.where(lam > 0, lam, 1.0), 0.0) if top > 0 else 0 * lam
+    if not top > 0:
+        return np.zeros_like(a)
+    floor = PINV_RTOL * top if floor is None else max(floor, PINV_RTOL * top)
+    inv = np.where(lam > floor, 1.0 / np.where(lam > floor, lam, 1.0), 0.0)
     return (vec * inv) @ vec.T
 
 
@@ -244,16 +255,47 @@ def _group(rest: np.ndarray, w: np.ndarray, members: np.ndarray | None) -> _Grou
     aqq = np.einsum("i,ij,ik->jk", w, q, q)
     size = math.sqrt(max(np.trace(aqq) / mass, 0.0)) or 1.0
     qt = quad_coords(q, 1.0 / size)
-    aqq_quad = np.einsum("i,ij,ik->jk", w, qt, qt)
+    # Centred quadratic moments: goals are g = c + T (q~ - mean q~).
+    quad_mean = (w @ qt) / mass
     return _Group(
         members=members,
         center=center,
         mass=mass,
         aqq_inv=_pinv_sym(aqq),
-        aqq_inv_quad=_pinv_sym(aqq_quad),
-        mq_quad=w @ qt,
+        aqq_inv_quad=_quad_inverse(qt - quad_mean, w),
+        quad_mean=quad_mean,
         size=size,
     )
+
+
+def _quad_inverse(qc: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """A generalised inverse G of C = Σ w q~ q~ᵀ (centred q~) that fits linear terms first.
+
+    Rest shapes on a quadric (a sphere, a cylinder, a plane: most meshes'
+    clusters) make C singular, and a relation such as x² + y² + z² = r²
+    about an off-centre cluster ties the linear coordinates to the
+    quadratic ones. The minimum-norm pseudo-inverse then spreads the rest
+    shape over both, so the fit's linear block at rest is not I and its
+    volume normalisation distorts a shape that should stay at rest. Here
+    the quadratic coordinates u are first made orthogonal to the linear
+    ones, u' = u - B q (B their least-squares regression on q), so that any
+    singular direction is purely quadratic; G = Mᵀ (M C Mᵀ)⁺ M with
+    M = [[I, 0], [-B, I]]. Ã = Ã_pq G is then [I 0 0] at rest.
+    """
+    lin, quad = qc[:, :3], qc[:, 3:]
+    c_ll = np.einsum("i,ij,ik->jk", w, lin, lin)
+    c_lu = np.einsum("i,ij,ik->jk", w, lin, quad)
+    m = np.eye(9)
+    m[3:, :3] = -(_pinv_sym(c_ll) @ c_lu).T
+    qm = qc @ m.T
+    c = np.einsum("i,ij,ik->jk", w, qm, qm)
+    # Exactly block diagonal: the off-diagonal blocks are round-off.
+    c[:3, 3:] = 0.0
+    c[3:, :3] = 0.0
+    pinv = np.zeros((9, 9))
+    pinv[:3, :3] = _pinv_sym(c[:3, :3])
+    pinv[3:, 3:] = _pinv_sym(c[3:, 3:], QUAD_PINV_RTOL * np.linalg.eigvalsh(c[:3, :3])[-1])
+    return m.T @ pinv @ m
 
 
 def _is_solid(rest: np.ndarray, w: np.ndarray, members: np.ndarray) -> bool:
@@ -647,11 +689,8 @@ class ModelBuilder:
                 t.mat99,
             ),
             group_quad_inv_size=arr([1.0 / g.size for g, _ in groups], scalar),
-            group_mq_quad=arr(
-                np.stack([g.mq_quad for g, _ in groups]) * gobj[:, None]
-                if has_quad
-                else np.zeros((n_quad, 9)),
-                t.vec9,
+            group_quad_mean=arr(
+                np.stack([g.quad_mean for g, _ in groups]) if has_quad else np.zeros((n_quad, 9)), t.vec9
             ),
             vertex_rest=arr(rest, t.vec3),
             vertex_mass=arr(vmass, scalar),

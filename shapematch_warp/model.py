@@ -52,11 +52,12 @@ class Model:
         group_rest_center: rest centre of mass of the group relative to its object's [m], shape [G], vec3.
         group_mass: group mass [kg] (a vertex counts fully in each of its groups), shape [G].
         group_aqq_inv: (Σ m q qᵀ)⁻¹ [1/(kg m²)] over the group, pseudo-inverse, shape [G], mat33.
-        group_aqq_inv_quad: (Σ m q~ q~ᵀ)⁻¹, pseudo-inverse, shape [G], 9x9 (size 1 without quadratic objects).
+        group_aqq_inv_quad: (Σ m (q~ - q~̄)(q~ - q~̄)ᵀ)⁻¹, the centred quadratic moment, pseudo-inverse,
+            shape [G], 9x9 (size 1 without quadratic objects).
         group_quad_inv_size: 1/L [1/m], L the group's RMS rest radius; the quadratic coordinates
             are q~ = [x, y, z, x²/L, y²/L, z²/L, xy/L, yz/L, zx/L], all in metres, so that
             Ã_qq stays well conditioned at any size, shape [G].
-        group_mq_quad: Σ m q~ [kg m], shape [G], vec9 (size 1 without quadratic objects).
+        group_quad_mean: q~̄ = Σ m q~ / Σ m [m], shape [G], vec9 (size 1 without quadratic objects).
         vertex_rest: rest offset q from the object's rest centre of mass [m], shape [V], vec3.
         vertex_mass: vertex masses [kg], shape [V].
         vertex_pinned: 1 for kinematic (pinned) vertices, shape [V], uint8 (size 1 if none).
@@ -92,7 +93,7 @@ class Model:
     group_aqq_inv: wp.array
     group_aqq_inv_quad: wp.array
     group_quad_inv_size: wp.array
-    group_mq_quad: wp.array
+    group_quad_mean: wp.array
     vertex_rest: wp.array
     vertex_mass: wp.array
     vertex_pinned: wp.array

@@ -60,17 +60,13 @@ from __future__ import annotations
 import difflib
 import math
 import os
+import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
 
 from .builder import PRECISIONS, Material, ModelBuilder
 from .errors import SceneError

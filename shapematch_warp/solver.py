@@ -21,7 +21,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.polar import POLAR_METHODS
-from .kernels.shape_match import StepFeatures, step_kernel
+from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
 from .kernels.types import types_for
 from .model import Model, State
 
@@ -85,6 +85,9 @@ class Solver:
         threads: CPU shards launched in parallel (default: the CPU count);
             ignored on CUDA.
         diagnostics: also write :class:`Diagnostics` (slower; for tests).
+        accumulate64: for float32 models, do the arithmetic of a substep in
+            float64 and store float32 (default; a resting float32 object
+            drifts otherwise). False is pure float32.
     """
 
     def __init__(
@@ -96,6 +99,7 @@ class Solver:
         polar_iterations: int = 4,
         threads: int | None = None,
         diagnostics: bool = False,
+        accumulate64: bool = True,
     ):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"substep length must be > 0 [s], got {dt}")
@@ -115,11 +119,13 @@ class Solver:
             pins=model.has_pins,
             clusters=model.has_clusters,
             plasticity=model.has_plasticity,
+            accumulate64=bool(accumulate64) and model.scalar == wp.float32,
             polar=polar,
             polar_iterations=int(polar_iterations) if polar == "iterative" else 0,
             diagnostics=diagnostics,
         )
         self.kernel = step_kernel(scalar, self.features)
+        self._compute = compute_scalar(scalar, self.features)
 
         # Material parameters at this step length: physical k and c become
         # the per-step alpha and velocity factor.
@@ -133,7 +139,9 @@ class Solver:
             self.object_keep = wp.array(keep, dtype=scalar)
             nv = model.vertex_count if diagnostics else 1
             no = model.group_count if diagnostics else 1
-            self.vertex_goal_sum = wp.zeros(model.vertex_count if model.has_clusters else 1, dtype=t.vec3)
+            self.vertex_goal_sum = wp.zeros(
+                model.vertex_count if model.has_clusters else 1, dtype=types_for(self._compute).vec3
+            )
             self.diagnostics = Diagnostics(
                 centroid=wp.zeros(no, dtype=t.vec3),
                 apq=wp.zeros(no, dtype=t.mat39),
@@ -164,14 +172,14 @@ class Solver:
         key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
         launches = self._launches.get(key)
         if launches is None:
-            m, d, s = self.model, self.diagnostics, self.model.scalar
+            m, d, s = self.model, self.diagnostics, self._compute
             launches = []
             for first, count in self.shards:
                 inputs = [
                     m.object_vertex_start, m.object_group_start, m.object_model, m.object_beta,
                     m.object_plastic, m.group_member_start, m.group_members, m.group_rest_center,
-                    m.group_mass, m.group_aqq_inv, m.group_aqq_inv_quad, m.group_quad_inv_size,
-                    m.group_mq_quad, m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count,
+                    m.group_aqq_inv, m.group_aqq_inv_quad, m.group_quad_inv_size, m.group_quad_mean,
+                    m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count,
                     types_for(s).vec3(*m.gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
                     first, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed),
                     state.x, state.v, state.group_rotation, state.group_plastic,

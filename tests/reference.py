@@ -1,0 +1,479 @@
+"""Independent NumPy float64 reference of the shape-matching substep.
+
+Written from the equations of Müller, Heidelberger, Teschner and Gross,
+"Meshless deformations based on shape matching" (SIGGRAPH 2005), as the
+project specifies them, not from the Warp kernels: plain per-object loops,
+``np.linalg.svd`` for the polar decomposition and ``np.linalg.pinv`` for the
+rest moments. Nothing here imports ``shapematch_warp``; a scene is described
+by :class:`ObjectSpec` records, which the tests turn into a ``ModelBuilder``
+scene as well as into a :class:`RefModel`.
+
+One substep of length h, per object (masses m, total M, rest offsets q from
+the rest centre of mass):
+
+- c = Σ m x / M; A_pq = Σ m (x - c) qᵀ (quadratic: Ã_pq = Σ m (x - c) q~ᵀ);
+- R = rotation of the polar decomposition of A_pq (det R = +1);
+- rigid: T = R; linear: A = A_pq A_qq⁺, A /= cbrt(det A) if det A > DET_EPS
+  else A = R (then ‖A‖_F capped at sqrt(3) STRETCH_MAX), T = β A + (1 - β) R;
+  quadratic: Ã the weighted least-squares
+  fit x - c ≈ Ã (q~ - q̄~) at the current positions, with the linear terms
+  fitted first (the quadratic coordinates made orthogonal to the linear ones,
+  so that a rest shape on a quadric fits as [I 0 0]), its linear block
+  normalised the same way, else Ã = [R 0 0], T = β Ã + (1 - β) [R 0 0];
+- g = T q + c (or T (q~ - q̄~) + c, q̄~ the mass-weighted mean);
+- v <- keep v + alpha (g - x) / h + h gravity, x <- x + h v;
+- ground plane and pinned vertices (see :func:`step`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+RIGID, LINEAR, QUADRATIC = "rigid", "linear", "quadratic"
+
+# Volume normalisation threshold of the linear (and quadratic) fit, from the
+# project's specification of the scheme.
+DET_EPS = 1.0e-2
+# Strain limit of the volume-normalised fit: if its Frobenius norm exceeds
+# sqrt(3) STRETCH_MAX it is scaled down to that norm.
+STRETCH_MAX = 2.0
+
+# Relative eigenvalue cut-off of the rest-moment pseudo-inverses: a planar
+# rest shape has A_qq of rank 2, the 8 corners of a box Ã_qq of rank 7; the
+# missing modes are exactly zero up to round-off (~1e-16 relative).
+PINV_RCOND = 1.0e-9
+# Quadratic modes (after removing their regression on the linear
+# coordinates) with a mass moment below this fraction of the largest linear
+# moment are not fitted: small clusters have quadratic modes that barely
+# exist, and fitting them amplifies round-off (the project's specification).
+QUAD_MOMENT_FLOOR = 1.0e-2
+
+
+# ---------------------------------------------------------------------------
+# Geometry helpers
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Rotation matrix of a quaternion (x, y, z, w); normalised first."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+        ]
+    )
+
+
+def rotation_matrix(rotation) -> np.ndarray:
+    """3x3 rotation of None (identity), a 3x3 matrix or a quaternion (x, y, z, w)."""
+    if rotation is None:
+        return np.eye(3)
+    r = np.asarray(rotation, dtype=np.float64)
+    return r.copy() if r.shape == (3, 3) else quat_to_matrix(r)
+
+
+def axis_angle(axis, angle: float) -> np.ndarray:
+    """Rotation matrix of ``angle`` [rad] about ``axis`` (Rodrigues)."""
+    k = np.asarray(axis, dtype=np.float64)
+    k = k / np.linalg.norm(k)
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Areas [m²] of the triangles ``faces`` [F, 3] of ``vertices`` [n, 3]."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def lumped_masses(vertices: np.ndarray, faces: np.ndarray | None, total: float) -> np.ndarray:
+    """Area-lumped vertex masses [kg]: m_i = M (Σ_{t ∋ i} area_t / 3) / Σ area.
+
+    A point set (no faces) gets equal masses.
+    """
+    n = len(vertices)
+    if faces is None or len(faces) == 0:
+        return np.full(n, total / n)
+    share = np.zeros(n)
+    areas = triangle_areas(vertices, faces)
+    for tri, area in zip(np.asarray(faces), areas, strict=True):
+        for i in tri:
+            share[i] += area / 3.0
+    return total * share / share.sum()
+
+
+def closed_mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed volume [m³] of a closed mesh by the divergence theorem (sum of tetrahedra)."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return float(np.sum(a * np.cross(b, c)) / 6.0)
+
+
+def quad_coords(q: np.ndarray, size: float) -> np.ndarray:
+    """q~ = [x, y, z, x²/L, y²/L, z²/L, xy/L, yz/L, zx/L] of offsets q [n, 3], L = ``size``."""
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    return np.column_stack(
+        [x, y, z, x * x / size, y * y / size, z * z / size, x * y / size, y * z / size, z * x / size]
+    )
+
+
+def polar_rotation(a: np.ndarray) -> np.ndarray:
+    """Proper rotation of the polar decomposition of a 3x3 matrix.
+
+    R = U diag(1, 1, det(U Vᵀ)) Vᵀ from A = U Σ Vᵀ: the rotation closest to
+    A (maximising tr(Rᵀ A)); for det A < 0 the direction of the smallest
+    singular value is flipped, so that R is never a reflection.
+    """
+    u, _, vt = np.linalg.svd(a)
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+# ---------------------------------------------------------------------------
+# Scene description and the reference model
+
+
+@dataclass
+class ObjectSpec:
+    """One object of a test scene, as given to ``ModelBuilder.add_object``.
+
+    Attributes:
+        vertices: mesh vertices [m], [n, 3] (unscaled).
+        faces: triangles [F, 3] or None (point set).
+        material: a ``shapematch_warp.Material`` (read here through its
+            attributes model, stiffness, alpha, beta, damping only).
+        mass: total mass [kg], or None for ``density`` (or 1 kg).
+        density: [kg/m³], times the closed mesh's volume.
+        position: translation of the mesh origin [m].
+        rotation: None, 3x3 matrix or quaternion (x, y, z, w).
+        scale: uniform or per-axis scale, applied first.
+        velocity: initial linear velocity [m/s].
+        angular_velocity: initial angular velocity about the centre of mass [rad/s].
+        pinned: indices of pinned vertices, or None.
+        vertex_weights: relative vertex masses instead of area lumping, or None.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray | None
+    material: Any
+    mass: float | None = None
+    density: float | None = None
+    position: tuple = (0.0, 0.0, 0.0)
+    rotation: Any = None
+    scale: Any = 1.0
+    velocity: tuple = (0.0, 0.0, 0.0)
+    angular_velocity: tuple = (0.0, 0.0, 0.0)
+    pinned: Any = None
+    vertex_weights: np.ndarray | None = None
+
+    def builder_kwargs(self) -> dict:
+        """Keyword arguments of ``ModelBuilder.add_object`` after (vertices, faces, material)."""
+        return {
+            "mass": self.mass,
+            "density": self.density,
+            "position": self.position,
+            "rotation": self.rotation,
+            "scale": self.scale,
+            "velocity": self.velocity,
+            "angular_velocity": self.angular_velocity,
+            "pinned": self.pinned,
+            "vertex_weights": self.vertex_weights,
+        }
+
+
+@dataclass
+class RefObject:
+    """Rest data of one object (float64).
+
+    Attributes:
+        model: ``"rigid"``, ``"linear"`` or ``"quadratic"``.
+        q: rest offsets from the rest centre of mass [m], [n, 3].
+        m: vertex masses [kg], [n].
+        com: rest centre of mass in mesh coordinates (scaled) [m].
+        size: RMS rest radius L = sqrt(Σ m |q|² / M) [m].
+        aqq_inv: (Σ m q qᵀ)⁺, [3, 3].
+        beta, stiffness, alpha, damping: material parameters (stiffness or alpha is None).
+        pinned: boolean mask of pinned vertices, [n].
+        x0, v0: initial positions [m] and velocities [m/s], [n, 3].
+    """
+
+    model: str
+    q: np.ndarray
+    m: np.ndarray
+    com: np.ndarray
+    size: float
+    aqq_inv: np.ndarray
+    beta: float
+    stiffness: float | None
+    alpha: float | None
+    damping: float
+    pinned: np.ndarray
+    x0: np.ndarray
+    v0: np.ndarray
+
+    @property
+    def mass(self) -> float:
+        """Total mass [kg]."""
+        return float(self.m.sum())
+
+    def step_alpha(self, h: float) -> float:
+        """Per-substep alpha at substep length h: min(1, k h²) or the raw alpha."""
+        return float(self.alpha) if self.alpha is not None else min(1.0, self.stiffness * h * h)
+
+
+@dataclass
+class RefModel:
+    """A batch of :class:`RefObject` with flat vertex arrays (CSR offsets ``start``)."""
+
+    objects: list[RefObject]
+    gravity: np.ndarray
+    ground: tuple[float, float, float] | None  # (height, restitution, friction)
+    start: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        counts = [len(o.q) for o in self.objects]
+        self.start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+    @property
+    def object_count(self) -> int:
+        """Number of objects."""
+        return len(self.objects)
+
+    def slice(self, k: int) -> slice:
+        """Vertex range of object k in the flat arrays."""
+        return slice(int(self.start[k]), int(self.start[k + 1]))
+
+    def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Flat initial positions [m] and velocities [m/s], [V, 3]."""
+        return np.concatenate([o.x0 for o in self.objects]), np.concatenate([o.v0 for o in self.objects])
+
+    def bounce_speed(self, h: float) -> float:
+        """Normal speed [m/s] at or below which a ground contact does not bounce: 2 |g| h."""
+        return 2.0 * float(np.linalg.norm(self.gravity)) * h
+
+
+def _pinv(a: np.ndarray) -> np.ndarray:
+    return np.linalg.pinv(a, rcond=PINV_RCOND, hermitian=True)
+
+
+def ref_object(spec: ObjectSpec) -> RefObject:
+    """Rest data and initial state of one object, from its spec."""
+    mat = spec.material
+    scale = np.broadcast_to(np.asarray(spec.scale, dtype=np.float64), (3,))
+    verts = np.asarray(spec.vertices, dtype=np.float64) * scale
+    faces = None if spec.faces is None else np.asarray(spec.faces)
+    if spec.density is not None:
+        total = spec.density * closed_mesh_volume(verts, faces)
+    else:
+        total = 1.0 if spec.mass is None else float(spec.mass)
+    if spec.vertex_weights is not None:
+        w = np.asarray(spec.vertex_weights, dtype=np.float64)
+        m = total * w / w.sum()
+    else:
+        m = lumped_masses(verts, faces, total)
+    com = m @ verts / total
+    q = verts - com
+    size = math.sqrt(float(m @ np.sum(q * q, axis=1)) / total)
+    quad_coords(q, size)
+    pinned = np.zeros(len(q), dtype=bool)
+    if spec.pinned is not None:
+        pinned[np.asarray(spec.pinned, dtype=np.int64)] = True
+    rot = rotation_matrix(spec.rotation)
+    rq = q @ rot.T
+    x0 = np.asarray(spec.position, dtype=np.float64) + rot @ com + rq
+    v0 = np.asarray(spec.velocity, dtype=np.float64) + np.cross(np.asarray(spec.angular_velocity, float), rq)
+    return RefObject(
+        model=mat.model,
+        q=q,
+        m=m,
+        com=com,
+        size=size,
+        aqq_inv=_pinv(np.einsum("i,ij,ik->jk", m, q, q)),
+        beta=float(mat.beta),
+        stiffness=None if mat.stiffness is None else float(mat.stiffness),
+        alpha=None if mat.alpha is None else float(mat.alpha),
+        damping=float(mat.damping),
+        pinned=pinned,
+        x0=x0,
+        v0=v0,
+    )
+
+
+def ref_model(specs: list[ObjectSpec], gravity=(0.0, 0.0, -9.81), ground=None) -> RefModel:
+    """The reference batch of ``specs``; ``ground`` is None or (height, restitution, friction)."""
+    return RefModel([ref_object(s) for s in specs], np.asarray(gravity, dtype=np.float64), ground)
+
+
+# ---------------------------------------------------------------------------
+# The substep
+
+
+@dataclass
+class StepResult:
+    """Intermediate and final results of one reference substep.
+
+    Attributes:
+        centroid: [O, 3] centres of mass [m].
+        apq: [O, 3, 9] A_pq in the 3x3 block (rigid, linear) or Ã_pq (quadratic).
+        rotation: [O, 3, 3] polar rotations.
+        transform: [O, 3, 9] goal maps (3x3 block, zero elsewhere, for rigid and linear).
+        goal: [V, 3] goal positions [m].
+        x, v: [V, 3] positions [m] and velocities [m/s] after the substep.
+    """
+
+    centroid: np.ndarray
+    apq: np.ndarray
+    rotation: np.ndarray
+    transform: np.ndarray
+    goal: np.ndarray
+    x: np.ndarray
+    v: np.ndarray
+
+
+def goal_map(obj: RefObject, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid, A_pq (3x9), R and T (3x9) of one object at positions x [n, 3]."""
+    m, q = obj.m, obj.q
+    # The centroid and the offsets from it in extended precision (80-bit on
+    # x86): otherwise the reference's own rounding of c, eps |c|, would be in
+    # every offset of an object far from the origin.
+    xl = x.astype(np.longdouble)
+    cl = m.astype(np.longdouble) @ xl / np.longdouble(m.sum())
+    c, d = cl.astype(np.float64), (xl - cl).astype(np.float64)
+    apq = np.zeros((3, 9))
+    transform = np.zeros((3, 9))
+    apq3 = np.einsum("i,ij,ik->jk", m, d, q)
+    rot = polar_rotation(apq3)
+    if obj.model == RIGID:
+        apq[:, :3] = apq3
+        transform[:, :3] = rot
+    elif obj.model == LINEAR:
+        apq[:, :3] = apq3
+        a = apq3 @ obj.aqq_inv
+        det = np.linalg.det(a)
+        a = _limit_stretch(a / np.cbrt(det)) if det > DET_EPS else rot
+        transform[:, :3] = obj.beta * a + (1.0 - obj.beta) * rot
+    elif obj.model == QUADRATIC:
+        qt = quad_coords(q, obj.size)
+        apq = np.einsum("i,ij,ik->jk", m, d, qt)
+        a = quadratic_fit(d, qt - m @ qt / m.sum(), m)
+        det = np.linalg.det(a[:, :3])
+        if det > DET_EPS:
+            a[:, :3] = _limit_stretch(a[:, :3] / np.cbrt(det))
+        else:
+            a = np.zeros((3, 9))
+            a[:, :3] = rot
+        rot9 = np.zeros((3, 9))
+        rot9[:, :3] = rot
+        transform = obj.beta * a + (1.0 - obj.beta) * rot9
+    else:
+        raise ValueError(f"unknown model {obj.model!r}")
+    return c, apq, rot, transform
+
+
+def _limit_stretch(a: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(a)
+    cap = math.sqrt(3.0) * STRETCH_MAX
+    return a * (cap / norm) if norm > cap else a
+
+
+def quadratic_fit(d: np.ndarray, qc: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Weighted least squares d ≈ Ã qc [3, 9], linear terms first.
+
+    The quadratic columns of the design matrix are replaced by their
+    residuals after regression on the linear columns; the two blocks are
+    then fitted separately (minimum norm within each), and the result is
+    mapped back to the original coordinates.
+    """
+    sw = np.sqrt(m)[:, None]
+    lin, quad = qc[:, :3] * sw, qc[:, 3:] * sw
+    b = np.linalg.lstsq(lin, quad, rcond=PINV_RCOND)[0]  # quad ≈ lin @ b
+    resid = quad - lin @ b
+    dw = d * sw
+    a_lin = np.linalg.lstsq(lin, dw, rcond=PINV_RCOND)[0].T
+    # Singular values of the weighted design are square roots of the moments.
+    u, sv, vt = np.linalg.svd(resid, full_matrices=False)
+    floor = math.sqrt(QUAD_MOMENT_FLOOR) * np.linalg.svd(lin, compute_uv=False)[0]
+    floor = max(floor, PINV_RCOND * sv[0])
+    inv = np.where(sv > floor, 1.0 / np.where(sv > floor, sv, 1.0), 0.0)
+    a_quad = ((vt.T * inv) @ (u.T @ dw)).T
+    return np.concatenate([a_lin - a_quad @ b.T, a_quad], axis=1)
+
+
+def goals(obj: RefObject, c: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """Goal positions g = T q + c (T (q~ - q̄~) + c for quadratic objects), [n, 3]."""
+    if obj.model == QUADRATIC:
+        qt = quad_coords(obj.q, obj.size)
+        return (qt - obj.m @ qt / obj.m.sum()) @ transform.T + c
+    return obj.q @ transform[:, :3].T + c
+
+
+def ground_response(
+    x: np.ndarray, v: np.ndarray, ground: tuple[float, float, float], bounce_speed: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ground plane z = height after the update, vertex by vertex.
+
+    Below the plane: z is set to the height; if moving into it (v_z < 0), the
+    normal velocity is reflected with restitution e (0 when |v_z| <= bounce
+    speed) and the tangential velocity scaled by max(0, 1 - μ (1 + e) |v_z| / |v_t|).
+    """
+    height, restitution, friction = ground
+    x, v = x.copy(), v.copy()
+    for i in range(len(x)):
+        if x[i, 2] >= height:
+            continue
+        x[i, 2] = height
+        vz = v[i, 2]
+        if vz >= 0.0:
+            continue
+        e = restitution if -vz > bounce_speed else 0.0
+        vt = math.hypot(v[i, 0], v[i, 1])
+        keep_t = max(0.0, 1.0 - friction * (1.0 + e) * (-vz) / vt) if vt > 0.0 else 0.0
+        v[i, :2] *= keep_t
+        v[i, 2] = -e * vz
+    return x, v
+
+
+def step(ref: RefModel, x: np.ndarray, v: np.ndarray, h: float) -> StepResult:
+    """One substep of length h [s] of the whole batch from flat x, v [V, 3]."""
+    x = np.asarray(x, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    n_obj = ref.object_count
+    out = StepResult(
+        centroid=np.zeros((n_obj, 3)),
+        apq=np.zeros((n_obj, 3, 9)),
+        rotation=np.zeros((n_obj, 3, 3)),
+        transform=np.zeros((n_obj, 3, 9)),
+        goal=np.zeros_like(x),
+        x=x.copy(),
+        v=v.copy(),
+    )
+    for k, obj in enumerate(ref.objects):
+        sl = ref.slice(k)
+        xk, vk = x[sl], v[sl]
+        c, apq, rot, transform = goal_map(obj, xk)
+        g = goals(obj, c, transform)
+        alpha = obj.step_alpha(h)
+        keep = math.exp(-obj.damping * h)
+        vn = keep * vk + alpha * (g - xk) / h + h * ref.gravity
+        xn = xk + h * vn
+        if ref.ground is not None:
+            xn, vn = ground_response(xn, vn, ref.ground, ref.bounce_speed(h))
+        xn[obj.pinned] = xk[obj.pinned]
+        vn[obj.pinned] = 0.0
+        out.centroid[k], out.apq[k], out.rotation[k], out.transform[k] = c, apq, rot, transform
+        out.goal[sl], out.x[sl], out.v[sl] = g, xn, vn
+    return out
+
+
+def trajectory(
+    ref: RefModel, x: np.ndarray, v: np.ndarray, h: float, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities after n substeps of length h [s] from x, v."""
+    for _ in range(n):
+        r = step(ref, x, v, h)
+        x, v = r.x, r.v
+    return x, v
