@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .builder import Material, ModelBuilder, quad_coords
+from .builder import Clusters, Material, ModelBuilder, quad_coords
 from .kernels.stream import stream_kernel
 from .meshes import make_primitive
 from .solver import Solver
@@ -38,21 +38,31 @@ class Row:
     objects: int
     vertices_per_object: int
     model: str
+    clusters: int = 1
     solver: float = math.nan
     stream: float = math.nan
     numpy: float = math.nan
 
 
-def build_icospheres(count: int, subdivisions: int, model: str, ground: bool = True, precision="float32"):
-    """``count`` icospheres in a grid above the ground, one model for all."""
+def build_icospheres(
+    count: int, subdivisions: int, model: str, ground: bool = True, precision="float32", clusters: int = 1
+):
+    """``count`` icospheres in a grid above the ground, one model for all.
+
+    ``clusters`` > 1 cuts each into n x n x n overlapping groups, n = round(cbrt(clusters)).
+    """
     mesh = make_primitive("icosphere", subdivisions=subdivisions, radius=0.5)
+    n = round(clusters ** (1.0 / 3.0))
+    spec = Clusters(count=(n, n, n)) if n > 1 else None
     b = ModelBuilder()
     if ground:
         b.set_ground(0.0, 0.4, 0.5)
     side = math.ceil(math.sqrt(count))
     mat = Material(model=model, stiffness=1.0e4, beta=0.5, damping=1.0)
     for k in range(count):
-        b.add_object(mesh.vertices, mesh.faces, mat, position=(1.2 * (k % side), 1.2 * (k // side), 2.0))
+        b.add_object(
+            mesh.vertices, mesh.faces, mat, position=(1.2 * (k % side), 1.2 * (k // side), 2.0), clusters=spec
+        )
     return b.finalize(device=wp.get_device(), precision=precision)
 
 
@@ -131,7 +141,7 @@ def _best_rate(fn, vertex_steps: int, repeats: int) -> float:
 def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str, threads: int | None) -> Row:
     """Fills ``row``'s throughputs, the solver and its baselines alternately."""
     subdiv = {42: 1, 162: 2, 642: 3}[row.vertices_per_object]
-    model = build_icospheres(row.objects, subdiv, row.model)
+    model = build_icospheres(row.objects, subdiv, row.model, clusters=row.clusters)
     dt = 1.0 / (60 * substeps)
     solver = Solver(model, dt, polar=polar, threads=threads)
     state = model.state()
@@ -175,7 +185,7 @@ def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str,
         solver_rates.append(_best_rate(run_solver, vs, repeats))
         stream_rates.append(_best_rate(run_stream, vs, repeats))
     row.solver, row.stream = max(solver_rates), max(stream_rates)
-    if with_numpy:
+    if with_numpy and row.clusters == 1:
         ref = NumpyStep(model, dt, row.model, 1.0e4, 1.0, 0.5)
 
         def run_numpy():
@@ -190,15 +200,15 @@ def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str,
 def format_table(rows: list[Row]) -> str:
     """Markdown table of the rows."""
     lines = [
-        "| case | objects x vertices | model | solver [M vertex-steps/s] | stream floor [M/s] "
-        "| solver/stream | numpy [M/s] | solver/numpy |",
-        "|---|---|---|---:|---:|---:|---:|---:|",
+        "| case | objects x vertices | model | groups per object | solver [M vertex-steps/s] "
+        "| stream floor [M/s] | solver/stream | numpy [M/s] | solver/numpy |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
+        np_cols = "| - | -" if math.isnan(r.numpy) else f"| {r.numpy / 1e6:.2f} | {r.solver / r.numpy:.0f}"
         lines.append(
-            f"| {r.name} | {r.objects} x {r.vertices_per_object} | {r.model} | {r.solver / 1e6:.1f} "
-            f"| {r.stream / 1e6:.1f} | {r.solver / r.stream:.2f} | {r.numpy / 1e6:.2f} "
-            f"| {r.solver / r.numpy:.0f} |"
+            f"| {r.name} | {r.objects} x {r.vertices_per_object} | {r.model} | {r.clusters} "
+            f"| {r.solver / 1e6:.1f} | {r.stream / 1e6:.1f} | {r.solver / r.stream:.2f} {np_cols} |"
         )
     return "\n".join(lines)
 
@@ -214,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="CPU shards (default: CPU count)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy baseline (slow)")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
+    p.add_argument("--only", default=None, help="run only rows whose name contains this")
     args = p.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     if args.device:
@@ -221,9 +232,14 @@ def main(argv: list[str] | None = None) -> int:
     big, small = (1000, 10000) if not args.quick else (20, 50)
     if args.objects:
         big = small = args.objects
-    rows = [Row("large objects", big, 642, model) for model in ("rigid", "linear", "quadratic")] + [
-        Row("many small objects", small, 42, model) for model in ("rigid", "linear", "quadratic")
-    ]
+    models = ("rigid", "linear", "quadratic")
+    rows = (
+        [Row("large objects", big, 642, model) for model in models]
+        + [Row("many small objects", small, 42, model) for model in models]
+        + [Row("clustered", big, 642, "linear", clusters=c) for c in (8, 27)]
+    )
+    if args.only:
+        rows = [r for r in rows if args.only in r.name]
     print(
         f"device {wp.get_device()}, polar {args.polar}, {args.substeps} substeps per frame, "
         f"threads {args.threads or 'auto'}",
