@@ -38,6 +38,11 @@ default)::
     # pinned = { box = [[x0, y0, z0], [x1, y1, z1]] }  # all vertices in the box, in the mesh's
     #                           own frame after scale, before rotation and translation
     copies = { count = [10, 10, 1], spacing = 1.2 }    # a grid of copies, see below
+    clusters = { count = [4, 1, 1] }   # overlapping match regions (Müller 2005 §4.4); or
+    # clusters = { cell = 0.25 }       # cubes of this edge [m]; optional overlap (default 0.5
+    #                           cell widths grown on every side, in [0, 1])
+    plasticity = { yield = 0.05, creep = 10.0, max = 0.5 }   # plastic flow per group (§4.5):
+    #                           yield and max on ‖S - I‖, creep [1/s]
 
 ``copies`` keys: ``count`` (required, 3 integers >= 1), ``spacing`` (required,
 a number or 3 numbers [m]), ``jitter`` (a number or 3 numbers >= 0 [m],
@@ -68,7 +73,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from .builder import PRECISIONS, Material, ModelBuilder
+from .builder import PRECISIONS, Clusters, Material, ModelBuilder, Plasticity
 from .errors import SceneError
 from .kernels.polar import POLAR_METHODS
 from .kernels.types import MODEL_NAMES
@@ -102,9 +107,11 @@ _SIMULATION_KEYS = ("fps", "substeps", "frames", "gravity", "precision", "polar"
 _GROUND_KEYS = ("height", "restitution", "friction", "half_size")
 _OBJECT_KEYS = (
     "name", "mesh", "position", "rotation", "scale", "velocity", "angular_velocity", "mass", "density",
-    "model", "stiffness", "alpha", "beta", "damping", "pinned", "copies",
+    "model", "stiffness", "alpha", "beta", "damping", "pinned", "copies", "clusters", "plasticity",
 )  # fmt: skip
 _PINNED_KEYS = ("indices", "box")
+_CLUSTERS_KEYS = ("cell", "count", "overlap")
+_PLASTICITY_KEYS = ("yield", "creep", "max")
 _COPIES_KEYS = ("count", "spacing", "jitter", "random_rotation", "seed")
 
 
@@ -172,6 +179,8 @@ class ObjectSpec:
         mass: total mass [kg], or None when ``density`` is given.
         density: [kg/m³], or None.
         pinned: sorted indices of vertices that never move, or None.
+        clusters: overlapping match regions, or None (the whole object is one group).
+        plasticity: plastic flow, or None (elastic).
     """
 
     name: str
@@ -186,6 +195,8 @@ class ObjectSpec:
     mass: float | None
     density: float | None
     pinned: np.ndarray | None
+    clusters: Clusters | None = None
+    plasticity: Plasticity | None = None
 
 
 @dataclass(eq=False)
@@ -243,6 +254,8 @@ class Scene:
                     velocity=obj.velocity,
                     angular_velocity=obj.angular_velocity,
                     pinned=obj.pinned,
+                    clusters=obj.clusters,
+                    plasticity=obj.plasticity,
                     name=obj.name,
                 )
             except ValueError as exc:
@@ -592,6 +605,8 @@ class _Reader:
 
         material = self.material(t)
         pinned = self.pinned(t, mesh, scale)
+        clusters = self.clusters(t)
+        plasticity = self.plasticity(t)
 
         copies = t.table("copies", _COPIES_KEYS)
         base = {
@@ -604,6 +619,8 @@ class _Reader:
             "mass": mass,
             "density": density,
             "pinned": pinned,
+            "clusters": clusters,
+            "plasticity": plasticity,
         }
         if copies is None:
             return [ObjectSpec(name=name, position=position, rotation=rotation, **base)]
@@ -640,6 +657,33 @@ class _Reader:
             )
             for c in range(n)
         ]
+
+    def clusters(self, t: _Table) -> Clusters | None:
+        c = t.table("clusters", _CLUSTERS_KEYS)
+        if c is None:
+            return None
+        if c.has("cell") == c.has("count"):
+            c.fail(None, "give cell [m] or count [nx, ny, nz], exactly one")
+        overlap = c.number("overlap", 0.5, ge=0.0, le=1.0)
+        if c.has("cell"):
+            return Clusters(cell=c.number("cell", gt=0.0, unit="m"), overlap=overlap)
+        count = c.raw("count")
+        if not (isinstance(count, list) and len(count) == 3):
+            c.fail("count", f"must be an array of 3 integers [nx, ny, nz], {_got(count)}")
+        for i, n in enumerate(count):
+            if not _is_int(n) or n < 1:
+                self.fail(f"{c.key('count')}[{i}]", f"must be an integer >= 1, {_got(n)}")
+        return Clusters(count=tuple(count), overlap=overlap)
+
+    def plasticity(self, t: _Table) -> Plasticity | None:
+        p = t.table("plasticity", _PLASTICITY_KEYS)
+        if p is None:
+            return None
+        return Plasticity(
+            yield_strain=p.number("yield", 0.05, ge=0.0),
+            creep=p.number("creep", 10.0, ge=0.0, unit="1/s"),
+            max_strain=p.number("max", 0.5, ge=0.0),
+        )
 
     def material(self, t: _Table) -> Material:
         model = t.string("model", "linear", choices=tuple(MODEL_NAMES))

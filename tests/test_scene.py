@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from shapematch_warp.builder import ModelBuilder
+from shapematch_warp.builder import Clusters, ModelBuilder, Plasticity
 from shapematch_warp.errors import SceneError
 from shapematch_warp.scene import (
     DEFAULT_STIFFNESS,
@@ -471,6 +471,40 @@ BAD = [
     ),
     ("copies-not-table", BOX + "copies = 3\n", "objects[0].copies", "must be a table"),
     ("second-object", BOX + BOX + "mass = -2\n", "objects[1].mass", "got -2"),
+    (
+        "unknown-clusters-key",
+        BOX + "clusters = { cells = 0.2 }\n",
+        "objects[0].clusters.cells",
+        "unknown key",
+    ),
+    (
+        "clusters-cell-and-count",
+        BOX + "clusters = { cell = 0.2, count = [2, 1, 1] }\n",
+        "objects[0].clusters",
+        "exactly one",
+    ),
+    ("clusters-neither", BOX + "clusters = { overlap = 0.5 }\n", "objects[0].clusters", "exactly one"),
+    ("clusters-zero-cell", BOX + "clusters = { cell = 0.0 }\n", "objects[0].clusters.cell", "got 0"),
+    (
+        "clusters-bad-count",
+        BOX + "clusters = { count = [2, 0, 1] }\n",
+        "objects[0].clusters.count[1]",
+        ">= 1",
+    ),
+    (
+        "clusters-overlap",
+        BOX + "clusters = { cell = 0.2, overlap = 2 }\n",
+        "objects[0].clusters.overlap",
+        "got 2",
+    ),
+    (
+        "plasticity-key",
+        BOX + "plasticity = { yeld = 0.1 }\n",
+        "objects[0].plasticity.yeld",
+        "did you mean 'yield'",
+    ),
+    ("plasticity-negative", BOX + "plasticity = { creep = -1 }\n", "objects[0].plasticity.creep", "got -1"),
+    ("plasticity-nan", BOX + "plasticity = { max = nan }\n", "objects[0].plasticity.max", "nan"),
 ]
 
 
@@ -486,6 +520,20 @@ def test_bad_input_is_one_line_naming_file_and_key(tmp_path, text, key, fragment
         assert info.value.key == key
         assert message.startswith(f"{path}: {key}: ")
     assert fragment in message
+
+
+def test_clusters_and_plasticity_reach_the_model(tmp_path):
+    text = (
+        '[[objects]]\nmesh = { primitive = "box", subdivisions = 4 }\n'
+        "clusters = { count = [2, 1, 1], overlap = 0.25 }\n"
+        "plasticity = { yield = 0.1, creep = 5, max = 0.3 }\n"
+    )
+    scene = load_scene(write(tmp_path, text))
+    (obj,) = scene.objects
+    assert obj.clusters == Clusters(count=(2, 1, 1), overlap=0.25)
+    assert obj.plasticity == Plasticity(yield_strain=0.1, creep=5.0, max_strain=0.3)
+    model = scene.build(device="cpu")
+    assert model.group_count == 2 and model.has_clusters and model.has_plasticity
 
 
 def test_bad_mesh_files(tmp_path):

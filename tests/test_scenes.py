@@ -7,6 +7,7 @@ inside out), and none is below the ground.
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from shapematch_warp.scene import load_scene
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 # Frames each test run writes after frame 0: a few, to stay fast.
-FRAMES = {"three_shapes": 8, "models_compared": 8, "many_bouncing": 3}
+FRAMES = {"three_shapes": 8, "models_compared": 8, "many_bouncing": 3, "bar_clusters": 8, "plastic_drop": 8}
 
 
 def test_every_shipped_scene_is_covered():
@@ -92,3 +93,35 @@ def test_objects_keep_their_shape_after_the_default_run(name):
         deviation = np.linalg.norm(b - a @ (u @ vt).T, axis=1).max()
         size = np.ptp(rest, axis=0).max()
         assert deviation < 0.1 * size, f"{obj.name}: {deviation / size:.3f} of its size off its rest shape"
+
+
+def _run_default(name):
+    scene = load_scene(SCENES / f"{name}.toml")
+    model = scene.build(device="cpu")
+    solver = scene.make_solver(model)
+    try:
+        state = model.state()
+        for _ in range(scene.simulation.frames):
+            solver.advance(state, scene.simulation.substeps)
+        x = state.x.numpy().astype(np.float64)
+    finally:
+        solver.close()
+    starts = model.host_object_vertex_start
+    return scene, model, [x[starts[k] : starts[k + 1]] for k in range(model.object_count)]
+
+
+def test_bar_clusters_bend_more_with_more_clusters():
+    _scene, model, xs = _run_default("bar_clusters")
+    groups = np.diff(model.host_object_group_start)
+    assert list(groups) == [1, 2, 3, 8]
+    # Tip sag below the clamped height (2 m, half thickness 0.1 m).
+    sag = [2.0 - 0.1 - x[:, 2].min() for x in xs]
+    assert all(b > 1.1 * a for a, b in itertools.pairwise(sag)), sag
+
+
+def test_plastic_objects_keep_a_dent_that_elastic_ones_do_not():
+    scene, _model, xs = _run_default("plastic_drop")
+    height = {o.name: x[:, 2].max() - x[:, 2].min() for o, x in zip(scene.objects, xs, strict=True)}
+    for kind in ("ball", "box", "clustered_ball"):
+        elastic, plastic = height[f"elastic_{kind}"], height[f"plastic_{kind}"]
+        assert plastic < 0.85 * elastic, (kind, elastic, plastic)
