@@ -3,7 +3,9 @@
 Contacts are position projections with a velocity response, applied after
 the vertex update of every substep: nothing ends a substep inside a
 collider, whatever the step length or speed (the student report's penalty
-force let objects sink).
+force let objects sink). One response serves the ground and every static
+collider (:func:`contact_response_func`); colliders differ only in their
+signed distance (:func:`collider_distance_func`).
 """
 
 import functools
@@ -12,35 +14,189 @@ import warp as wp
 
 from .types import types_for
 
+# Static collider kinds, as stored in ``Model.collider_kind``.
+COLLIDER_PLANE = 0
+COLLIDER_SPHERE = 1
+COLLIDER_BOX = 2
+COLLIDER_MESH = 3
+COLLIDER_KINDS = {
+    "plane": COLLIDER_PLANE,
+    "sphere": COLLIDER_SPHERE,
+    "box": COLLIDER_BOX,
+    "mesh": COLLIDER_MESH,
+}
+
 
 @functools.cache
-def ground_response_func(scalar):
-    """Returns ``ground(x, v, height, restitution, friction, bounce_speed) -> (x, v)``.
+def collider_struct(scalar):
+    """Returns the Warp struct type holding a batch's static colliders, arrays in ``scalar`` precision.
 
-    A vertex below the plane z = height is put back on it (a position
-    projection, so nothing sinks whatever the step). If it moves into the
-    plane, its normal velocity is reflected with the restitution (zero when
-    slower than ``bounce_speed``, so resting contact does not chatter), and
-    its tangential velocity loses friction times the normal velocity change
-    (Coulomb), stopping at zero rather than reversing.
+    Fields, each of shape [C]: ``kind`` (COLLIDER_*), ``position`` [m],
+    ``rotation`` (world from local), ``size`` (sphere radius in x, box half
+    extents [m], mesh search distance in x [m]), ``mesh`` (``wp.Mesh`` id or
+    0), ``material`` (restitution, friction, unused), and ``lower``/``upper``
+    [m], a world box outside which no point touches the collider.
+    """
+    t = types_for(scalar)
+
+    @wp.struct
+    class Colliders:
+        kind: wp.array(dtype=wp.int32)
+        position: wp.array(dtype=t.vec3)
+        rotation: wp.array(dtype=t.mat33)
+        size: wp.array(dtype=t.vec3)
+        mesh: wp.array(dtype=wp.uint64)
+        material: wp.array(dtype=t.vec3)
+        lower: wp.array(dtype=t.vec3)
+        upper: wp.array(dtype=t.vec3)
+
+    return Colliders
+
+
+@functools.cache
+def contact_response_func(scalar):
+    """Returns ``respond(x, v, n, phi, restitution, friction, bounce_speed, h) -> (x, v)``.
+
+    ``x`` is the vertex after its update x_old + h v, ``phi`` < 0 its signed
+    distance into the collider and ``n`` the collider's outward normal there:
+
+    - position: pushed out by -phi along n (a projection: no sinking);
+    - friction (Coulomb, in position form): the projection is a normal
+      velocity change of -phi/h, so the tangential velocity may change by at
+      most friction x (-phi/h); it is reduced by that much (stopping at zero,
+      never reversing), and the position follows the reduced velocity, so a
+      vertex held by static friction does not creep;
+    - normal velocity: reflected with the restitution when moving in faster
+      than ``bounce_speed``, else zeroed, so resting contact does not chatter.
+
+    On a slope of angle θ, each substep's gravity h g sin θ tangential against
+    a projection h² g cos θ deep: a vertex stays put iff friction >= tan θ.
     """
     vec3 = types_for(scalar).vec3
 
     @wp.func
-    def ground(x: vec3, v: vec3, height: scalar, restitution: scalar, friction: scalar, bounce_speed: scalar):
+    def respond(
+        x: vec3,
+        v: vec3,
+        n: vec3,
+        phi: scalar,
+        restitution: scalar,
+        friction: scalar,
+        bounce_speed: scalar,
+        h: scalar,
+    ):
+        depth = -phi
+        vn = wp.dot(v, n)
+        vt = v - vn * n
+        lt = wp.length(vt)
+        vt_new = vec3(scalar(0.0))
+        if lt > scalar(0.0):
+            vt_new = vt * wp.max(scalar(0.0), scalar(1.0) - friction * depth / (h * lt))
+        vn_new = vn
+        if vn < scalar(0.0):
+            vn_new = wp.where(-vn > bounce_speed, -restitution * vn, scalar(0.0))
+        return x + depth * n + h * (vt_new - vt), vt_new + vn_new * n
+
+    return respond
+
+
+@functools.cache
+def ground_response_func(scalar):
+    """Returns ``ground(x, v, height, restitution, friction, bounce_speed, h) -> (x, v)`` for z = height."""
+    vec3 = types_for(scalar).vec3
+    respond = contact_response_func(scalar)
+
+    @wp.func
+    def ground(
+        x: vec3,
+        v: vec3,
+        height: scalar,
+        restitution: scalar,
+        friction: scalar,
+        bounce_speed: scalar,
+        h: scalar,
+    ):
         xo = x
         vo = v
         if x[2] < height:
-            xo = vec3(x[0], x[1], height)
-            vz = v[2]
-            if vz < scalar(0.0):
-                e = wp.where(-vz > bounce_speed, restitution, scalar(0.0))
-                dv = -(scalar(1.0) + e) * vz
-                vt = wp.sqrt(v[0] * v[0] + v[1] * v[1])
-                keep_t = scalar(0.0)
-                if vt > scalar(0.0):
-                    keep_t = wp.max(scalar(0.0), scalar(1.0) - friction * dv / vt)
-                vo = vec3(v[0] * keep_t, v[1] * keep_t, -e * vz)
+            up = vec3(scalar(0.0), scalar(0.0), scalar(1.0))
+            xo, vo = respond(x, v, up, x[2] - height, restitution, friction, bounce_speed, h)
+            xo = vec3(xo[0], xo[1], height)  # exactly on the plane, whatever the rounding
         return xo, vo
 
     return ground
+
+
+@functools.cache
+def collider_distance_func(scalar):
+    """Returns ``distance(kind, position, rotation, size, mesh, p) -> (phi, n)``.
+
+    Signed distance phi [m] of point p to a static collider (negative
+    inside) and the outward unit normal n at the nearest surface point:
+
+    - plane: through ``position`` with normal ``rotation`` times +Z; the
+      half-space below it is solid;
+    - sphere: centre ``position``, radius ``size[0]``;
+    - box: centre ``position``, orientation ``rotation``, half extents ``size``;
+    - mesh: the ``wp.Mesh`` ``mesh`` (world coordinates), searched within
+      ``size[0]`` of p; the side its faces point to is outside, so an open
+      mesh (a ramp, a bowl) is solid behind its faces up to that depth.
+      Farther than the search distance: phi = +inf-like, no contact.
+    """
+    t = types_for(scalar)
+    vec3, mat33 = t.vec3, t.mat33
+    far = scalar(1.0e30)
+
+    @wp.func
+    def distance(kind: int, position: vec3, rotation: mat33, size: vec3, mesh: wp.uint64, p: vec3):
+        phi = far
+        n = vec3(scalar(0.0), scalar(0.0), scalar(1.0))
+        if kind == COLLIDER_PLANE:
+            n = vec3(rotation[0, 2], rotation[1, 2], rotation[2, 2])
+            phi = wp.dot(p - position, n)
+        elif kind == COLLIDER_SPHERE:
+            d = p - position
+            r = wp.length(d)
+            phi = r - size[0]
+            if r > scalar(0.0):
+                n = d / r
+        elif kind == COLLIDER_BOX:
+            local = wp.transpose(rotation) * (p - position)
+            q = vec3(wp.abs(local[0]), wp.abs(local[1]), wp.abs(local[2])) - size
+            if q[0] <= scalar(0.0) and q[1] <= scalar(0.0) and q[2] <= scalar(0.0):
+                # Inside: out through the nearest face.
+                axis = 0
+                if q[1] > q[axis]:
+                    axis = 1
+                if q[2] > q[axis]:
+                    axis = 2
+                nl = vec3(scalar(0.0))
+                nl[axis] = wp.sign(local[axis])
+                if nl[axis] == scalar(0.0):
+                    nl[axis] = scalar(1.0)
+                phi = q[axis]
+                n = rotation * nl
+            else:
+                closest = vec3(
+                    wp.clamp(local[0], -size[0], size[0]),
+                    wp.clamp(local[1], -size[1], size[1]),
+                    wp.clamp(local[2], -size[2], size[2]),
+                )
+                diff = local - closest
+                phi = wp.length(diff)
+                n = rotation * (diff / phi)
+        elif kind == COLLIDER_MESH:
+            pf = wp.vec3f(p)
+            query = wp.mesh_query_point_sign_normal(mesh, pf, wp.float32(size[0]))
+            if query.result:
+                cp = vec3(wp.mesh_eval_position(mesh, query.face, query.u, query.v))
+                d = p - cp
+                r = wp.length(d)
+                phi = scalar(query.sign) * r
+                if r > scalar(1.0e-9):
+                    n = d * (scalar(query.sign) / r)
+                else:
+                    n = vec3(wp.mesh_eval_face_normal(mesh, query.face))
+        return phi, n
+
+    return distance

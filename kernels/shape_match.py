@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from .contact import ground_response_func
+from .contact import collider_distance_func, collider_struct, contact_response_func, ground_response_func
 from .polar import polar_rotation_func
 from .types import MODEL_LINEAR, MODEL_QUADRATIC, types_for
 
@@ -59,6 +59,7 @@ class StepFeatures:
         linear: the batch has linear objects.
         quadratic: the batch has quadratic objects.
         ground: the scene has a ground plane.
+        colliders: the scene has static colliders (planes, spheres, boxes, meshes).
         pins: the batch has pinned vertices.
         polar: polar decomposition method (see :mod:`polar`).
         polar_iterations: iterations of the ``"iterative"`` method.
@@ -75,6 +76,7 @@ class StepFeatures:
     linear: bool = True
     quadratic: bool = False
     ground: bool = False
+    colliders: bool = False
     pins: bool = False
     polar: str = "svd64"
     polar_iterations: int = 4
@@ -167,7 +169,11 @@ def step_kernel(scalar, features: StepFeatures):
     vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
     ground = ground_response_func(scalar)
+    respond = contact_response_func(scalar)
+    collider_distance = collider_distance_func(scalar)
     squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
+
+    Colliders = collider_struct(storage)
 
     @wp.func
     def accumulate(
@@ -347,6 +353,7 @@ def step_kernel(scalar, features: StepFeatures):
         ground_restitution: scalar,
         ground_friction: scalar,
         bounce_speed: scalar,
+        colliders: Colliders,
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
         diag_goal: wp.array(dtype=st.vec3),
@@ -362,7 +369,20 @@ def step_kernel(scalar, features: StepFeatures):
         vi = keep * vec3(v[i]) + ah * d + hg
         xn = xi + h * vi
         if wp.static(f.ground):
-            xn, vi = ground(xn, vi, ground_height, ground_restitution, ground_friction, bounce_speed)
+            xn, vi = ground(xn, vi, ground_height, ground_restitution, ground_friction, bounce_speed, h)
+        if wp.static(f.colliders):
+            for c in range(colliders.kind.shape[0]):
+                lo = vec3(colliders.lower[c])
+                hi = vec3(colliders.upper[c])
+                if xn[0] >= lo[0] and xn[1] >= lo[1] and xn[2] >= lo[2]:
+                    if xn[0] <= hi[0] and xn[1] <= hi[1] and xn[2] <= hi[2]:
+                        phi, n = collider_distance(
+                            colliders.kind[c], vec3(colliders.position[c]), mat33(colliders.rotation[c]),
+                            vec3(colliders.size[c]), colliders.mesh[c], xn,
+                        )  # fmt: skip
+                        if phi < scalar(0.0):
+                            mat = vec3(colliders.material[c])
+                            xn, vi = respond(xn, vi, n, phi, mat[0], mat[1], bounce_speed, h)
         x[i] = st.vec3(xn)
         v[i] = st.vec3(vi)
 
@@ -389,6 +409,7 @@ def step_kernel(scalar, features: StepFeatures):
         ground_height: scalar,
         ground_restitution: scalar,
         ground_friction: scalar,
+        colliders: Colliders,
         # Step:
         object_offset: int,
         h: scalar,
@@ -480,7 +501,7 @@ def step_kernel(scalar, features: StepFeatures):
                 d = (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
                 integrate(
                     i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                    ground_friction, bounce_speed, x, v, diag_goal,
+                    ground_friction, bounce_speed, colliders, x, v, diag_goal,
                 )  # fmt: skip
         if wp.static(f.clusters):
             if not single:
@@ -541,7 +562,7 @@ def step_kernel(scalar, features: StepFeatures):
                     vertex_goal_sum[i] = vec3(scalar(0.0))
                     integrate(
                         i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                        ground_friction, bounce_speed, x, v, diag_goal,
+                        ground_friction, bounce_speed, colliders, x, v, diag_goal,
                     )  # fmt: skip
 
     return shape_match_step

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .kernels.contact import COLLIDER_BOX, COLLIDER_MESH, COLLIDER_PLANE, COLLIDER_SPHERE, collider_struct
 from .kernels.types import MODEL_NAMES, MODEL_QUADRATIC, types_for
-from .model import Ground, Model
+from .model import Collider, Ground, Model
 
 PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
 
@@ -425,6 +426,7 @@ class ModelBuilder:
         """
         self.gravity = tuple(float(g) for g in _vec3(gravity, "gravity"))
         self.ground: Ground | None = None
+        self._colliders: list[Collider] = []
         self._objects: list[_Object] = []
         self._shapes: dict[tuple, _RestShape] = {}
         self._shape_vertices: dict[tuple, np.ndarray] = {}
@@ -443,6 +445,117 @@ class ModelBuilder:
         if not (math.isfinite(friction) and friction >= 0.0):
             raise ValueError(f"ground friction must be finite and >= 0, got {friction}")
         self.ground = Ground(float(height), float(restitution), float(friction))
+
+    def _add_collider(self, collider: Collider) -> int:
+        if not (0.0 <= collider.restitution <= 1.0):
+            raise ValueError(
+                f"collider {collider.name!r}: restitution must be in [0, 1], got {collider.restitution}"
+            )
+        if not (math.isfinite(collider.friction) and collider.friction >= 0.0):
+            raise ValueError(
+                f"collider {collider.name!r}: friction must be finite and >= 0, got {collider.friction}"
+            )
+        self._colliders.append(collider)
+        return len(self._colliders) - 1
+
+    def add_plane(
+        self,
+        point: Sequence[float],
+        normal: Sequence[float],
+        *,
+        restitution: float = 0.4,
+        friction: float = 0.5,
+        name: str | None = None,
+    ) -> int:
+        """Adds a static half-space: solid below the plane through ``point`` [m] with outward ``normal``."""
+        name = name or f"plane_{len(self._colliders)}"
+        n = _vec3(normal, f"collider {name!r}: normal")
+        if not np.linalg.norm(n) > 0:
+            raise ValueError(f"collider {name!r}: normal must be non-zero")
+        n = n / np.linalg.norm(n)
+        # A rotation taking +Z to n (any one: the plane has no in-plane orientation).
+        helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        u = np.cross(helper, n)
+        u /= np.linalg.norm(u)
+        rot = np.stack([u, np.cross(n, u), n], axis=1)
+        return self._add_collider(
+            Collider(name, COLLIDER_PLANE, _vec3(point, f"collider {name!r}: point"), rot, np.zeros(3),
+                     restitution, friction)
+        )  # fmt: skip
+
+    def add_sphere_collider(
+        self,
+        center: Sequence[float],
+        radius: float,
+        *,
+        restitution=0.4,
+        friction=0.5,
+        name: str | None = None,
+    ) -> int:
+        """Adds a static solid sphere of ``radius`` [m] at ``center`` [m]."""
+        name = name or f"sphere_{len(self._colliders)}"
+        if not (math.isfinite(radius) and radius > 0):
+            raise ValueError(f"collider {name!r}: radius must be > 0 [m], got {radius}")
+        return self._add_collider(
+            Collider(name, COLLIDER_SPHERE, _vec3(center, f"collider {name!r}: center"), np.eye(3),
+                     np.array([radius, 0.0, 0.0]), restitution, friction)
+        )  # fmt: skip
+
+    def add_box_collider(
+        self,
+        center: Sequence[float],
+        half_extents: Sequence[float],
+        *,
+        rotation=None,
+        restitution: float = 0.4,
+        friction: float = 0.5,
+        name: str | None = None,
+    ) -> int:
+        """Adds a static solid box of ``half_extents`` [m] at ``center`` [m], rotated by ``rotation``."""
+        name = name or f"box_{len(self._colliders)}"
+        half = _vec3(half_extents, f"collider {name!r}: half_extents")
+        if np.any(half <= 0):
+            raise ValueError(f"collider {name!r}: half extents must be > 0 [m], got {half_extents!r}")
+        return self._add_collider(
+            Collider(name, COLLIDER_BOX, _vec3(center, f"collider {name!r}: center"), _rotation_matrix(rotation),
+                     half, restitution, friction)
+        )  # fmt: skip
+
+    def add_mesh_collider(
+        self,
+        vertices: np.ndarray,
+        faces: np.ndarray,
+        *,
+        position: Sequence[float] = (0.0, 0.0, 0.0),
+        rotation=None,
+        scale: float | Sequence[float] = 1.0,
+        search: float = 0.1,
+        restitution: float = 0.4,
+        friction: float = 0.5,
+        name: str | None = None,
+    ) -> int:
+        """Adds a static triangle mesh (a ramp, stairs, a bowl).
+
+        The side its faces point to is outside; behind a face is solid up to
+        ``search`` [m], so an open mesh works from its front side. A vertex
+        is tested against the faces within ``search`` of it, so ``search``
+        should exceed the deepest a vertex gets in one substep.
+        """
+        name = name or f"mesh_{len(self._colliders)}"
+        v = np.asarray(vertices, dtype=np.float64)
+        f = np.asarray(faces)
+        if v.ndim != 2 or v.shape[1] != 3 or not len(v) or not np.all(np.isfinite(v)):
+            raise ValueError(f"collider {name!r}: vertices must be finite, shape [n, 3]")
+        if f.ndim != 2 or f.shape[1] != 3 or not len(f) or f.min() < 0 or f.max() >= len(v):
+            raise ValueError(f"collider {name!r}: faces must be int [F, 3] indices into the vertices")
+        if not (math.isfinite(search) and search > 0):
+            raise ValueError(f"collider {name!r}: search must be > 0 [m], got {search}")
+        s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,))
+        world = (v * s) @ _rotation_matrix(rotation).T + _vec3(position, f"collider {name!r}: position")
+        return self._add_collider(
+            Collider(name, COLLIDER_MESH, np.zeros(3), np.eye(3), np.array([search, 0.0, 0.0]),
+                     restitution, friction, vertices=world, faces=f.astype(np.int32))
+        )  # fmt: skip
 
     def add_object(
         self,
@@ -559,6 +672,55 @@ class ModelBuilder:
         )
         return index
 
+    def _collider_arrays(self, scalar, device):
+        """The colliders as the kernel's struct, and the wp.Mesh objects it refers to."""
+        t = types_for(scalar)
+        cs = self._colliders
+        meshes = []
+        kind, pos, rot, size, ids, mat, lower, upper = [], [], [], [], [], [], [], []
+        big = 1.0e30
+        for c in cs:
+            kind.append(c.kind)
+            pos.append(c.position)
+            rot.append(c.rotation)
+            size.append(c.size)
+            mat.append((c.restitution, c.friction, 0.0))
+            mesh_id = 0
+            if c.kind == COLLIDER_PLANE:
+                lo, hi = np.full(3, -big), np.full(3, big)
+            elif c.kind == COLLIDER_SPHERE:
+                lo, hi = c.position - c.size[0], c.position + c.size[0]
+            elif c.kind == COLLIDER_BOX:
+                reach = np.abs(c.rotation) @ c.size
+                lo, hi = c.position - reach, c.position + reach
+            else:
+                mesh = wp.Mesh(
+                    points=wp.array(c.vertices, dtype=wp.vec3f, device=device),
+                    indices=wp.array(c.faces.ravel(), dtype=wp.int32, device=device),
+                )
+                meshes.append(mesh)
+                mesh_id = mesh.id
+                lo, hi = c.vertices.min(axis=0) - c.size[0], c.vertices.max(axis=0) + c.size[0]
+            ids.append(mesh_id)
+            lower.append(lo)
+            upper.append(hi)
+        struct = collider_struct(scalar)()
+
+        def arr(a, dtype, shape):
+            a = np.asarray(a, dtype=np.float64 if dtype is not wp.int32 else np.int32).reshape(shape)
+            return wp.array(a, dtype=dtype, device=device)
+
+        n = len(cs)
+        struct.kind = wp.array(np.asarray(kind, np.int32), dtype=wp.int32, device=device)
+        struct.position = arr(pos, t.vec3, (n, 3))
+        struct.rotation = arr(rot, t.mat33, (n, 3, 3))
+        struct.size = arr(size, t.vec3, (n, 3))
+        struct.mesh = wp.array(np.asarray(ids, np.uint64), dtype=wp.uint64, device=device)
+        struct.material = arr(mat, t.vec3, (n, 3))
+        struct.lower = arr(lower, t.vec3, (n, 3))
+        struct.upper = arr(upper, t.vec3, (n, 3))
+        return struct, meshes
+
     def object_rest_shape(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Rest offsets q [m] and vertex masses [kg] of object ``index`` (float64, host)."""
         obj = self._objects[index]
@@ -656,6 +818,7 @@ class ModelBuilder:
         def arr(a, dtype):
             return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
 
+        colliders, collider_meshes = self._collider_arrays(scalar, device)
         n_quad = len(groups) if has_quad else 1
         return Model(
             device=device,
@@ -707,4 +870,7 @@ class ModelBuilder:
             has_pins=has_pins,
             has_clusters=has_clusters,
             has_plasticity=has_plasticity,
+            colliders=colliders,
+            collider_specs=list(self._colliders),
+            collider_meshes=collider_meshes,
         )

@@ -33,6 +33,33 @@ class Ground:
 
 
 @dataclass
+class Collider:
+    """A static collider (host description; the kernel reads ``Model.colliders``).
+
+    Attributes:
+        name: prim name in the USD output.
+        kind: ``kernels.contact.COLLIDER_*`` (plane, sphere, box, mesh).
+        position: plane point, sphere or box centre [m] (zero for meshes).
+        rotation: world from local; a plane's normal is its +Z.
+        size: sphere radius in x, box half extents, mesh search distance in x [m].
+        restitution: normal velocity kept after a bounce, in [0, 1].
+        friction: Coulomb coefficient, >= 0.
+        vertices: a mesh collider's world vertices [m], else None.
+        faces: a mesh collider's triangles, else None.
+    """
+
+    name: str
+    kind: int
+    position: np.ndarray
+    rotation: np.ndarray
+    size: np.ndarray
+    restitution: float
+    friction: float
+    vertices: np.ndarray | None = None
+    faces: np.ndarray | None = None
+
+
+@dataclass
 class Model:
     """Static description of a batch of objects, on one device, in one precision.
 
@@ -62,6 +89,11 @@ class Model:
         vertex_mass: vertex masses [kg], shape [V].
         vertex_pinned: 1 for kinematic (pinned) vertices, shape [V], uint8 (size 1 if none).
         vertex_inv_group_count: 1 / number of groups of each vertex, shape [V] (size 1 without clusters).
+
+    Static colliders: ``colliders`` (the kernel's struct, see
+    ``kernels.contact.collider_struct``), ``collider_specs`` (a
+    :class:`Collider` each, for output) and ``collider_meshes`` (the
+    ``wp.Mesh`` objects the struct refers to, kept alive here).
 
     Host data:
         object_names, object_faces (int32 [F, 3] per object, shared between
@@ -111,6 +143,9 @@ class Model:
     has_pins: bool
     has_clusters: bool
     has_plasticity: bool
+    colliders: object = None
+    collider_specs: list = field(default_factory=list)
+    collider_meshes: list = field(default_factory=list)
     extras: dict = field(default_factory=dict)
 
     @property

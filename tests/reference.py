@@ -412,28 +412,32 @@ def goals(obj: RefObject, c: np.ndarray, transform: np.ndarray) -> np.ndarray:
 
 
 def ground_response(
-    x: np.ndarray, v: np.ndarray, ground: tuple[float, float, float], bounce_speed: float
+    x: np.ndarray, v: np.ndarray, ground: tuple[float, float, float], bounce_speed: float, h: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ground plane z = height after the update, vertex by vertex.
 
-    Below the plane: z is set to the height; if moving into it (v_z < 0), the
-    normal velocity is reflected with restitution e (0 when |v_z| <= bounce
-    speed) and the tangential velocity scaled by max(0, 1 - μ (1 + e) |v_z| / |v_t|).
+    Below the plane (depth d = height - z > 0): pushed up to the plane. The
+    tangential velocity loses up to friction x d / h (Coulomb: the push is a
+    normal velocity change of d / h), never reversing, and the position
+    follows the change: x += h (v_t' - v_t). Moving into the plane (v_z < 0):
+    the normal velocity is reflected with restitution e, or zeroed when
+    |v_z| <= bounce speed.
     """
     height, restitution, friction = ground
     x, v = x.copy(), v.copy()
     for i in range(len(x)):
-        if x[i, 2] >= height:
+        depth = height - x[i, 2]
+        if depth <= 0.0:
             continue
+        vt = v[i, :2].copy()
+        lt = math.hypot(vt[0], vt[1])
+        vt_new = vt * max(0.0, 1.0 - friction * depth / (h * lt)) if lt > 0.0 else np.zeros(2)
+        x[i, :2] += h * (vt_new - vt)
         x[i, 2] = height
         vz = v[i, 2]
-        if vz >= 0.0:
-            continue
-        e = restitution if -vz > bounce_speed else 0.0
-        vt = math.hypot(v[i, 0], v[i, 1])
-        keep_t = max(0.0, 1.0 - friction * (1.0 + e) * (-vz) / vt) if vt > 0.0 else 0.0
-        v[i, :2] *= keep_t
-        v[i, 2] = -e * vz
+        if vz < 0.0:
+            vz = -restitution * vz if -vz > bounce_speed else 0.0
+        v[i] = (vt_new[0], vt_new[1], vz)
     return x, v
 
 
@@ -461,7 +465,7 @@ def step(ref: RefModel, x: np.ndarray, v: np.ndarray, h: float) -> StepResult:
         vn = keep * vk + alpha * (g - xk) / h + h * ref.gravity
         xn = xk + h * vn
         if ref.ground is not None:
-            xn, vn = ground_response(xn, vn, ref.ground, ref.bounce_speed(h))
+            xn, vn = ground_response(xn, vn, ref.ground, ref.bounce_speed(h), h)
         xn[obj.pinned] = xk[obj.pinned]
         vn[obj.pinned] = 0.0
         out.centroid[k], out.apq[k], out.rotation[k], out.transform[k] = c, apq, rot, transform

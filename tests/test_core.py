@@ -307,8 +307,10 @@ def test_batch_covers_every_branch():
     vz = pre.v[:, 2]
     hits = free & (pre.x[:, 2] < GROUND.height) & (vz < 0)
     bounce = hits & (-vz > r.bounce_speed(DT))
-    e = np.where(bounce, GROUND.restitution, 0.0)
-    stopped = hits & (GROUND.friction * (1 + e) * -vz >= np.hypot(pre.v[:, 0], pre.v[:, 1]))
+    # Coulomb in position form: the push-out depth d is a normal velocity
+    # change d / h, which stops tangential speeds up to friction x d / h.
+    depth = GROUND.height - pre.x[:, 2]
+    stopped = hits & (GROUND.friction * depth / DT >= np.hypot(pre.v[:, 0], pre.v[:, 1]))
     assert bounce.sum() >= 2, "no bounce"
     assert (hits & ~bounce).sum() >= 2, "no contact slower than the bounce speed"
     assert stopped.sum() >= 1, "friction never stops a vertex"

@@ -1,0 +1,115 @@
+"""Static colliders: planes at any angle, spheres, boxes and triangle meshes."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from shapematch_warp import Material, ModelBuilder, Solver
+from shapematch_warp.meshes import make_primitive
+
+wp.config.log_level = wp.LOG_WARNING
+
+H = 1.0 / 480.0
+THETA = math.radians(30.0)
+DOWNHILL = -np.array([math.cos(THETA), 0.0, math.sin(THETA)])
+NORMAL = np.array([-math.sin(THETA), 0.0, math.cos(THETA)])
+
+
+def _box_on_ramp(friction, ramp="plane"):
+    box = make_primitive("box", extents=[0.4, 0.4, 0.2], subdivisions=2)
+    b = ModelBuilder()
+    if ramp == "plane":
+        b.add_plane((0.0, 0.0, 0.0), NORMAL, restitution=0.0, friction=friction)
+    else:
+        # The same slope as a triangle mesh: a 20 m x 4 m quad through the origin.
+        u = -DOWNHILL * 10.0
+        w = np.array([0.0, 2.0, 0.0])
+        quad = np.array([-u - w, u - w, u + w, -u + w])
+        b.add_mesh_collider(quad, np.array([[0, 1, 2], [0, 2, 3]]), restitution=0.0, friction=friction)
+    c, s = math.cos(-THETA), math.sin(-THETA)
+    rotation = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # box bottom parallel to the slope
+    b.add_object(box.vertices, box.faces, Material(model="rigid", stiffness=1e5), position=0.1 * NORMAL,
+                 rotation=rotation)  # fmt: skip
+    model = b.finalize("cpu")
+    return model, model.state(), Solver(model, H)
+
+
+def _centroid(state):
+    return state.x.numpy().astype(np.float64).mean(axis=0)
+
+
+@pytest.mark.parametrize("ramp", ["plane", "mesh"])
+def test_friction_one_holds_an_object_on_a_30_degree_ramp(ramp):
+    _, state, solver = _box_on_ramp(1.0, ramp)
+    solver.advance(state, 240)  # 0.5 s to settle
+    a = _centroid(state)
+    solver.advance(state, 720)  # 1.5 s more
+    b = _centroid(state)
+    # tan 30° = 0.58 < 1: static friction. The contact vertices hold, but the
+    # shape-matched block creeps ~0.7 mm/s (measured 1.0 mm over 1.5 s, plane
+    # and mesh alike), against 3.7 m on a frictionless ramp in the same time.
+    assert np.linalg.norm(b - a) < 2e-3, np.linalg.norm(b - a)
+
+
+@pytest.mark.parametrize("ramp", ["plane", "mesh"])
+def test_frictionless_ramp_slides_with_g_sin_theta(ramp):
+    _, state, solver = _box_on_ramp(0.0, ramp)
+    a = _centroid(state)
+    solver.advance(state, 480)  # 1 s
+    b = _centroid(state)
+    travelled = float(np.dot(b - a, DOWNHILL))
+    expected = 0.5 * 9.81 * math.sin(THETA) * 1.0**2
+    assert abs(travelled / expected - 1.0) < 0.05, (travelled, expected)
+    # It slides on the slope, neither sinking into it nor lifting off.
+    assert abs(float(np.dot(b - a, NORMAL))) < 1e-3
+
+
+def _drop_onto(add_collider, inside):
+    ball = make_primitive("icosphere", subdivisions=2, radius=0.25)
+    b = ModelBuilder()
+    add_collider(b)
+    for k in range(3):
+        b.add_object(ball.vertices, ball.faces, Material(model="quadratic", stiffness=2e4, damping=1.0),
+                     position=(0.3 * (k - 1), 0.1 * k, 1.5 + 0.6 * k), velocity=(0.0, 0.0, -3.0))  # fmt: skip
+    model = b.finalize("cpu")
+    state = model.state()
+    solver = Solver(model, H)
+    deepest = 0.0
+    for _ in range(120):
+        solver.advance(state, 8)
+        x = state.x.numpy().astype(np.float64)
+        assert np.all(np.isfinite(x))
+        deepest = max(deepest, float(inside(x).max()))
+    return deepest, x
+
+
+def test_box_collider_stops_falling_objects():
+    center, half = np.array([0.0, 0.0, 0.25]), np.array([1.0, 1.0, 0.25])
+    deepest, x = _drop_onto(
+        lambda b: b.add_box_collider(center, half, restitution=0.2, friction=0.5),
+        lambda x: np.min(half - np.abs(x - center), axis=1),  # > 0 inside the box
+    )
+    assert deepest <= 1e-5
+    assert x[:, 2].min() > 0.5 - 1e-4  # resting on top of the box, not fallen through
+
+
+def test_sphere_collider_stops_falling_objects():
+    deepest, _ = _drop_onto(
+        lambda b: b.add_sphere_collider((0.0, 0.0, 0.0), 0.8, restitution=0.2, friction=0.5),
+        lambda x: 0.8 - np.linalg.norm(x, axis=1),
+    )
+    assert deepest <= 1e-5
+
+
+def test_collider_parameters_are_checked():
+    b = ModelBuilder()
+    with pytest.raises(ValueError, match="radius"):
+        b.add_sphere_collider((0, 0, 0), -1.0)
+    with pytest.raises(ValueError, match="normal"):
+        b.add_plane((0, 0, 0), (0, 0, 0))
+    with pytest.raises(ValueError, match="restitution"):
+        b.add_box_collider((0, 0, 0), (1, 1, 1), restitution=2.0)
+    with pytest.raises(ValueError, match="faces"):
+        b.add_mesh_collider(np.zeros((3, 3)), np.array([[0, 1, 5]]))
