@@ -59,7 +59,7 @@ def sdf_build_kernel(
     p = origin + cell * wp.vec3(float(i), float(j), float(k))
 
     d = float(FAR)
-    best = int(-1)
+    best = -1
     # The winding number classifies inside/outside from the whole surface, so
     # a node is signed correctly even where the nearest feature is an edge or
     # vertex of a thin or badly shaped part, and it degrades gracefully on a
@@ -84,7 +84,7 @@ def sdf_build_kernel(
         # drop a vertex that is nearer by more than a tie.
         radius = wp.sqrt(best_d2) * 1.0001 + 1.0e-12
         query = wp.bvh_query_sphere(vertex_bvh, p, radius)
-        item = int(0)
+        item = 0
         while wp.bvh_query_next(query, item):
             d2 = wp.length_sq(p - points[item])
             if d2 < best_d2:
@@ -134,7 +134,7 @@ def sdf_funcs(scalar):
         nz = dims[2]
         phi = scalar(FAR)
         grad = vec3(scalar(0.0))
-        node = int(-1)
+        node = -1
         # Written as "inside" tests so that a NaN coordinate counts as outside
         # instead of producing an out-of-range index.
         inside = u[0] >= scalar(0.0) and u[0] <= scalar(nx - 1)

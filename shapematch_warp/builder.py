@@ -516,10 +516,10 @@ class ModelBuilder:
         half = _vec3(half_extents, f"collider {name!r}: half_extents")
         if np.any(half <= 0):
             raise ValueError(f"collider {name!r}: half extents must be > 0 [m], got {half_extents!r}")
+        center = _vec3(center, f"collider {name!r}: center")
         return self._add_collider(
-            Collider(name, COLLIDER_BOX, _vec3(center, f"collider {name!r}: center"), _rotation_matrix(rotation),
-                     half, restitution, friction)
-        )  # fmt: skip
+            Collider(name, COLLIDER_BOX, center, _rotation_matrix(rotation), half, restitution, friction)
+        )
 
     def add_mesh_collider(
         self,
