@@ -84,7 +84,9 @@ def sdf_build_kernel(
         # drop a vertex that is nearer by more than a tie.
         radius = wp.sqrt(best_d2) * 1.0001 + 1.0e-12
         query = wp.bvh_query_sphere(vertex_bvh, p, radius)
-        item = 0
+        # wp.int32(...), not a bare literal: a literal is a constant in Warp, and the
+        # query writes the index into this variable.
+        item = wp.int32(0)
         while wp.bvh_query_next(query, item):
             d2 = wp.length_sq(p - points[item])
             if d2 < best_d2:

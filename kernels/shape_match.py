@@ -60,6 +60,9 @@ class StepFeatures:
         quadratic: the batch has quadratic objects.
         ground: the scene has a ground plane.
         colliders: the scene has static colliders (planes, spheres, boxes, meshes).
+        collisions: objects collide with each other: the kernel also writes each
+            object's bounds, centroid and rotation after the update, for the
+            contact stage (``kernels/collide.py``).
         pins: the batch has pinned vertices.
         polar: polar decomposition method (see :mod:`polar`).
         polar_iterations: iterations of the ``"iterative"`` method.
@@ -77,6 +80,7 @@ class StepFeatures:
     quadratic: bool = False
     ground: bool = False
     colliders: bool = False
+    collisions: bool = False
     pins: bool = False
     polar: str = "svd64"
     polar_iterations: int = 4
@@ -338,7 +342,7 @@ def step_kernel(scalar, features: StepFeatures):
         # Centred goals g = c + T (q~ - mean q~): Σ m (g - x) = 0, so the
         # goals add no momentum. t0 = T mean(q~) comes off the centroid.
         t0 = TL * q_mean + TS * sq_mean + TX * cr_mean
-        return shift, t0, TL, TS, TX
+        return shift, t0, R, TL, TS, TX
 
     @wp.func
     def integrate(
@@ -365,7 +369,7 @@ def step_kernel(scalar, features: StepFeatures):
         if wp.static(f.pins):
             if vertex_pinned[i] != wp.uint8(0):
                 v[i] = st.vec3(storage(0.0))
-                return
+                return xi
         vi = keep * vec3(v[i]) + ah * d + hg
         xn = xi + h * vi
         if wp.static(f.ground):
@@ -385,6 +389,7 @@ def step_kernel(scalar, features: StepFeatures):
                             xn, vi = respond(xn, vi, n, phi, mat[0], mat[1], bounce_speed, h)
         x[i] = st.vec3(xn)
         v[i] = st.vec3(vi)
+        return xn
 
     @wp.kernel(enable_backward=False, module="unique")
     def shape_match_step(
@@ -423,6 +428,11 @@ def step_kernel(scalar, features: StepFeatures):
         group_plastic: wp.array(dtype=st.mat33),
         # Scratch:
         vertex_goal_sum: wp.array(dtype=vec3),
+        # Out, for the contact stage (collisions only):
+        object_lower: wp.array(dtype=wp.vec3f),
+        object_upper: wp.array(dtype=wp.vec3f),
+        object_center: wp.array(dtype=st.vec3),
+        object_frame: wp.array(dtype=st.mat33),
         # Diagnostics out:
         diag_centroid: wp.array(dtype=st.vec3),
         diag_apq: wp.array(dtype=st.mat39),
@@ -447,6 +457,16 @@ def step_kernel(scalar, features: StepFeatures):
         keep = scalar(object_keep[o])
         hg = h * gravity
         Sp = wp.identity(3, dtype=scalar)
+
+        # Bounds and centroid of the updated positions (relative to the first
+        # vertex), and the linear goal map (a rotation for clustered objects),
+        # for the contact stage: it maps the rest shape onto the current one.
+        r0 = vec3(x[start])
+        new_m = scalar(0.0)
+        new_md = vec3(scalar(0.0))
+        lo = vec3(scalar(1.0e30))
+        hi = vec3(scalar(-1.0e30))
+        frame = wp.identity(3, dtype=scalar)
 
         single = True
         if wp.static(f.clusters):
@@ -483,7 +503,7 @@ def step_kernel(scalar, features: StepFeatures):
                     apq_sq,
                     apq_x,
                 )
-            shift, t0, TL, TS, TX = match_group(
+            shift, t0, R, TL, TS, TX = match_group(
                 g, model, is_quad, beta, h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
                 group_aqq_inv, group_aqq_inv_quad, group_quad_mean, group_rotation, group_plastic,
                 diag_apq, diag_rotation, diag_transform,
@@ -492,6 +512,7 @@ def step_kernel(scalar, features: StepFeatures):
             if wp.static(f.diagnostics):
                 diag_centroid[g] = st.vec3(c)
             c = c - t0
+            frame = TL
             for i in range(start, end):
                 q = vec3(vertex_rest[i])
                 if wp.static(f.plasticity):
@@ -499,10 +520,15 @@ def step_kernel(scalar, features: StepFeatures):
                 # (c - x) + T q rather than (T q + c) - x: c and x are both
                 # far from the origin, their difference is exact, T q small.
                 d = (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
-                integrate(
+                xn = integrate(
                     i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
                     ground_friction, bounce_speed, colliders, x, v, diag_goal,
                 )  # fmt: skip
+                if wp.static(f.collisions):
+                    new_m += scalar(vertex_mass[i])
+                    new_md += scalar(vertex_mass[i]) * (xn - r0)
+                    lo = wp.min(lo, xn)
+                    hi = wp.max(hi, xn)
         if wp.static(f.clusters):
             if not single:
                 # Every group matches the positions at the start of the
@@ -540,11 +566,14 @@ def step_kernel(scalar, features: StepFeatures):
                             apq_sq,
                             apq_x,
                         )
-                    shift, t0, TL, TS, TX = match_group(
+                    shift, t0, R, TL, TS, TX = match_group(
                         g, model, is_quad, beta, h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
                         group_aqq_inv, group_aqq_inv_quad, group_quad_mean, group_rotation, group_plastic,
                         diag_apq, diag_rotation, diag_transform,
                     )  # fmt: skip
+                    if g == g0:
+                        # A clustered object's contact frame: its first group's rotation.
+                        frame = R
                     c = r + shift
                     if wp.static(f.diagnostics):
                         diag_centroid[g] = st.vec3(c)
@@ -560,12 +589,26 @@ def step_kernel(scalar, features: StepFeatures):
                     # <= 1 (a sum would not).
                     d = vertex_goal_sum[i] * scalar(vertex_inv_group_count[i])
                     vertex_goal_sum[i] = vec3(scalar(0.0))
-                    integrate(
+                    xn = integrate(
                         i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
                         ground_friction, bounce_speed, colliders, x, v, diag_goal,
                     )  # fmt: skip
+                    if wp.static(f.collisions):
+                        new_m += scalar(vertex_mass[i])
+                        new_md += scalar(vertex_mass[i]) * (xn - r0)
+                        lo = wp.min(lo, xn)
+                        hi = wp.max(hi, xn)
+        if wp.static(f.collisions):
+            object_lower[o] = wp.vec3f(lo)
+            object_upper[o] = wp.vec3f(hi)
+            object_center[o] = st.vec3(r0 + new_md / new_m)
+            object_frame[o] = st.mat33(frame)
 
     return shape_match_step
+
+
+# The on/off features of a step kernel variant.
+FEATURE_FLAGS = ("linear", "quadratic", "ground", "colliders", "collisions", "pins", "clusters", "plasticity")
 
 
 def all_step_features(diagnostics: bool = False) -> list[StepFeatures]:
@@ -575,18 +618,28 @@ def all_step_features(diagnostics: bool = False) -> list[StepFeatures]:
     counts differ only in a loop bound.
     """
     out = []
-    for linear in (False, True):
-        for quadratic in (False, True):
-            for ground in (False, True):
-                for pins in (False, True):
-                    for clusters in (False, True):
-                        for plasticity in (False, True):
-                            for polar in ("svd", "svd64", "iterative"):
-                                iters = StepFeatures.polar_iterations if polar == "iterative" else 0
-                                out.append(
-                                    StepFeatures(
-                                        linear, quadratic, ground, pins, polar, iters, clusters, plasticity,
-                                        diagnostics,
-                                    )
-                                )  # fmt: skip
+    for bits in range(2 ** len(FEATURE_FLAGS)):
+        on = {name: bool(bits >> k & 1) for k, name in enumerate(FEATURE_FLAGS)}
+        for polar in ("svd", "svd64", "iterative"):
+            iters = StepFeatures.polar_iterations if polar == "iterative" else 0
+            out.append(StepFeatures(polar=polar, polar_iterations=iters, diagnostics=diagnostics, **on))
+    return out
+
+
+def pairwise_step_features() -> list[StepFeatures]:
+    """Variants with no feature, each feature alone, every pair of features, and all, for each polar method.
+
+    Every pair of feature flags is on together in at least one variant (the
+    code of two features meets only in shared variables, never deeper), at
+    a tenth of the cost of compiling all 2^8 x 3 variants.
+    """
+    sets = [()] + [(a,) for a in FEATURE_FLAGS]
+    sets += [(a, b) for k, a in enumerate(FEATURE_FLAGS) for b in FEATURE_FLAGS[k + 1 :]]
+    sets.append(FEATURE_FLAGS)
+    out = []
+    for on in sets:
+        for polar in ("svd", "svd64", "iterative"):
+            iters = StepFeatures.polar_iterations if polar == "iterative" else 0
+            flags = {name: name in on for name in FEATURE_FLAGS}
+            out.append(StepFeatures(polar=polar, polar_iterations=iters, **flags))
     return out

@@ -17,7 +17,7 @@ import warp as wp
 
 from .kernels.contact import COLLIDER_BOX, COLLIDER_MESH, COLLIDER_PLANE, COLLIDER_SPHERE, collider_struct
 from .kernels.types import MODEL_NAMES, MODEL_QUADRATIC, types_for
-from .model import Collider, Ground, Model
+from .model import Collider, Collisions, Ground, Model
 
 PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
 
@@ -427,6 +427,7 @@ class ModelBuilder:
         self.gravity = tuple(float(g) for g in _vec3(gravity, "gravity"))
         self.ground: Ground | None = None
         self._colliders: list[Collider] = []
+        self.collisions: Collisions | None = None
         self._objects: list[_Object] = []
         self._shapes: dict[tuple, _RestShape] = {}
         self._shape_vertices: dict[tuple, np.ndarray] = {}
@@ -445,6 +446,20 @@ class ModelBuilder:
         if not (math.isfinite(friction) and friction >= 0.0):
             raise ValueError(f"ground friction must be finite and >= 0, got {friction}")
         self.ground = Ground(float(height), float(restitution), float(friction))
+
+    def set_collisions(
+        self, thickness: float = 0.01, restitution: float = 0.2, friction: float = 0.5, resolution: int = 32
+    ) -> None:
+        """Makes objects collide with each other (see :class:`Collisions`; closed meshes)."""
+        if not (math.isfinite(thickness) and thickness >= 0.0):
+            raise ValueError(f"collision thickness must be finite and >= 0 [m], got {thickness}")
+        if not (0.0 <= restitution <= 1.0):
+            raise ValueError(f"collision restitution must be in [0, 1], got {restitution}")
+        if not (math.isfinite(friction) and friction >= 0.0):
+            raise ValueError(f"collision friction must be finite and >= 0, got {friction}")
+        if int(resolution) != resolution or not (4 <= resolution <= 256):
+            raise ValueError(f"collision resolution must be an integer in [4, 256], got {resolution}")
+        self.collisions = Collisions(float(thickness), float(restitution), float(friction), int(resolution))
 
     def _add_collider(self, collider: Collider) -> int:
         if not (0.0 <= collider.restitution <= 1.0):
@@ -672,6 +687,36 @@ class ModelBuilder:
         )
         return index
 
+    def _grid_arrays(self, scalar, device) -> dict:
+        """Signed distance grids of the objects' rest meshes (one per distinct shape), packed."""
+        from .sdf import build_sdf, pack_grids
+
+        t = types_for(scalar)
+        index: dict[tuple, int] = {}
+        grids = []
+        object_grid = np.empty(len(self._objects), np.int32)
+        for k, o in enumerate(self._objects):
+            if o.shape_key not in index:
+                if len(o.faces) == 0:
+                    raise ValueError(
+                        f"object {o.name!r}: collisions need a closed triangle mesh, it has no faces"
+                    )
+                index[o.shape_key] = len(grids)
+                grids.append(
+                    build_sdf(self._shapes[o.shape_key].rest, o.faces, resolution=self.collisions.resolution)
+                )
+            object_grid[k] = index[o.shape_key]
+        packed = pack_grids(grids)
+        return {
+            "object_grid": wp.array(object_grid, dtype=wp.int32, device=device),
+            "grid_origin": wp.array(packed.origin, dtype=t.vec3, device=device),
+            "grid_cell": wp.array(packed.cell, dtype=scalar, device=device),
+            "grid_dims": wp.array(packed.dims, dtype=wp.vec3i, device=device),
+            "grid_offset": wp.array(packed.offset, dtype=wp.int32, device=device),
+            "grid_distance": wp.array(packed.distance, dtype=wp.float32, device=device),
+            "grid_nearest": wp.array(packed.nearest, dtype=wp.int32, device=device),
+        }
+
     def _collider_arrays(self, scalar, device):
         """The colliders as the kernel's struct, and the wp.Mesh objects it refers to."""
         t = types_for(scalar)
@@ -819,6 +864,7 @@ class ModelBuilder:
             return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
 
         colliders, collider_meshes = self._collider_arrays(scalar, device)
+        grids = self._grid_arrays(scalar, device) if self.collisions is not None else {}
         n_quad = len(groups) if has_quad else 1
         return Model(
             device=device,
@@ -873,4 +919,6 @@ class ModelBuilder:
             colliders=colliders,
             collider_specs=list(self._colliders),
             collider_meshes=collider_meshes,
+            collisions=self.collisions,
+            **grids,
         )

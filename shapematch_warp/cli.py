@@ -1,7 +1,9 @@
 """The ``shapematch`` command (also ``python -m shapematch_warp``).
 
 Subcommands:
-    run SCENE.toml   simulate a scene file and write a USD animation.
+    run SCENE.toml        simulate a scene file and write a USD animation.
+    bench                 throughput benchmark (shapematch_warp.bench).
+    tradeoff [SCENE...]   speed against accuracy of the solver knobs (shapematch_warp.tradeoff).
 
 Adding a subcommand: either write ``_register_NAME(subparsers)`` that adds its
 parser with ``set_defaults(handler=...)`` (the handler takes the parsed
@@ -25,12 +27,14 @@ from typing import TextIO
 
 from .errors import ShapematchError, SimulationError
 from .meshes import MeshError
+from .quality import QUALITY_PRESETS
 
 PROG = "shapematch"
 
 # name -> (module with main(argv) -> int, help line). Each parses its own arguments.
 _DELEGATED: dict[str, tuple[str, str]] = {
     "bench": ("shapematch_warp.bench", "throughput benchmark (vertex-steps/s) against baselines"),
+    "tradeoff": ("shapematch_warp.tradeoff", "measure speed against accuracy of every solver knob"),
 }
 
 
@@ -120,6 +124,12 @@ def _register_run(subparsers) -> None:
     p.add_argument("--device", metavar="DEVICE", help="Warp device, e.g. cpu or cuda:0 (default: Warp's)")
     p.add_argument("--precision", choices=("float32", "float64"), help="override the scene's precision")
     p.add_argument(
+        "--quality",
+        choices=tuple(QUALITY_PRESETS),
+        help="solver preset (substeps, precision, polar, accumulate64; see docs/tradeoff.md) "
+        "replacing the scene's [simulation] settings; --precision still wins",
+    )
+    p.add_argument(
         "--threads",
         type=_int_at_least(1),
         metavar="N",
@@ -164,6 +174,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             write=not args.no_write,
             progress=bar,
             threads=args.threads,
+            quality=args.quality,
         )
     finally:
         bar.close()

@@ -33,6 +33,24 @@ class Ground:
 
 
 @dataclass
+class Collisions:
+    """Object-object contact settings.
+
+    Attributes:
+        thickness: contact distance [m]: vertices closer than this to another
+            object's surface are pushed out to it.
+        restitution: normal velocity kept after a bounce, in [0, 1].
+        friction: Coulomb coefficient, >= 0.
+        resolution: signed distance grid nodes along a rest mesh's longest axis.
+    """
+
+    thickness: float = 0.01
+    restitution: float = 0.2
+    friction: float = 0.5
+    resolution: int = 32
+
+
+@dataclass
 class Collider:
     """A static collider (host description; the kernel reads ``Model.colliders``).
 
@@ -95,6 +113,12 @@ class Model:
     :class:`Collider` each, for output) and ``collider_meshes`` (the
     ``wp.Mesh`` objects the struct refers to, kept alive here).
 
+    Object-object contact (``collisions`` set, else None): ``object_grid``
+    [O] (the signed distance grid of each object's rest mesh, in rest
+    offsets q), and the packed grids ``grid_origin`` [m], ``grid_cell`` [m],
+    ``grid_dims``, ``grid_offset``, ``grid_distance`` [m] and ``grid_nearest``
+    (see ``shapematch_warp.sdf.PackedGrids``).
+
     Host data:
         object_names, object_faces (int32 [F, 3] per object, shared between
         copies of one mesh), ground (or None), gravity [m/s²], precision.
@@ -146,6 +170,14 @@ class Model:
     colliders: object = None
     collider_specs: list = field(default_factory=list)
     collider_meshes: list = field(default_factory=list)
+    collisions: Collisions | None = None
+    object_grid: wp.array | None = None
+    grid_origin: wp.array | None = None
+    grid_cell: wp.array | None = None
+    grid_dims: wp.array | None = None
+    grid_offset: wp.array | None = None
+    grid_distance: wp.array | None = None
+    grid_nearest: wp.array | None = None
     extras: dict = field(default_factory=dict)
 
     @property

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import OutputError, SimulationError
+from .quality import apply_quality
 from .scene import Scene, load_scene
 
 __all__ = ["RunSummary", "check_output_path", "default_output_path", "run_scene"]
@@ -128,6 +129,7 @@ def run_scene(
     write: bool = True,
     progress: ProgressCallback | None = None,
     threads: int | None = None,
+    quality: str | None = None,
 ) -> RunSummary:
     """Simulates a scene and streams it to a USD file.
 
@@ -145,6 +147,11 @@ def run_scene(
         write: False to simulate without writing anything (benchmarks).
         progress: called as ``progress(frame, frames)`` after each frame.
         threads: CPU shards launched in parallel (default: the CPU count).
+        quality: ``"preview"``, ``"production"`` or ``"reference"``: replace the
+            scene's substeps, precision and polar settings (and the solver's
+            ``accumulate64``) with that preset of
+            :data:`~shapematch_warp.quality.QUALITY_PRESETS`; an explicit
+            ``precision`` still wins. None: the scene's own settings.
 
     Returns:
         What was done and how fast.
@@ -153,7 +160,7 @@ def run_scene(
         SceneError: an invalid scene, or an object the builder rejected.
         OutputError: the output file cannot be created.
         SimulationError: positions became non-finite.
-        ValueError: invalid ``frames``, ``precision`` or ``device``.
+        ValueError: invalid ``frames``, ``precision``, ``device`` or ``quality``.
     """
     import warp as wp
 
@@ -162,6 +169,9 @@ def run_scene(
     start = time.perf_counter()
     if not isinstance(scene, Scene):
         scene = load_scene(scene)
+    solver_kwargs = {}
+    if quality is not None:
+        scene, solver_kwargs = apply_quality(scene, quality)
     sim = scene.simulation
     frames = sim.frames if frames is None else frames
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
@@ -172,7 +182,7 @@ def run_scene(
     dev = wp.get_device(device)
 
     model = scene.build(device=dev, precision=precision)
-    solver = scene.make_solver(model, threads=threads)
+    solver = scene.make_solver(model, threads=threads, **solver_kwargs)
     build_seconds = time.perf_counter() - start
     simulate_seconds = 0.0
     try:
@@ -191,6 +201,10 @@ def run_scene(
                     writer.add_mesh(name, x0[starts[k] : starts[k + 1]], faces)
                 if model.ground is not None:
                     writer.add_ground(model.ground.height, scene.ground_half_size())
+                for collider in model.collider_specs:
+                    writer.add_static_mesh(
+                        collider.name, *collider_display_mesh(collider, scene.ground_half_size())
+                    )
                 writer.write_frame(0, state.x.numpy())
             if progress is not None:
                 progress(0, frames)
@@ -244,3 +258,24 @@ def run_scene(
         simulate_seconds=simulate_seconds,
         seconds=time.perf_counter() - start,
     )
+
+
+def collider_display_mesh(collider, half_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """World vertices [m] and triangles showing a static collider in the USD file.
+
+    A plane is drawn as a square of half edge ``half_size`` [m] about its point.
+    """
+    from .kernels.contact import COLLIDER_BOX, COLLIDER_PLANE, COLLIDER_SPHERE
+    from .meshes import make_primitive
+
+    if collider.kind == COLLIDER_PLANE:
+        u, w = collider.rotation[:, 0] * half_size, collider.rotation[:, 1] * half_size
+        p = collider.position
+        return np.array([p - u - w, p + u - w, p + u + w, p - u + w]), np.array([[0, 1, 2], [0, 2, 3]])
+    if collider.kind == COLLIDER_SPHERE:
+        m = make_primitive("icosphere", subdivisions=3, radius=float(collider.size[0]))
+        return m.vertices + collider.position, m.faces
+    if collider.kind == COLLIDER_BOX:
+        m = make_primitive("box", extents=[float(2 * e) for e in collider.size])
+        return m.vertices @ collider.rotation.T + collider.position, m.faces
+    return collider.vertices, collider.faces

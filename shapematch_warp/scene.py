@@ -67,7 +67,7 @@ import math
 import os
 import tomllib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -78,7 +78,7 @@ from .errors import SceneError
 from .kernels.polar import POLAR_METHODS
 from .kernels.types import MODEL_NAMES
 from .meshes import PRIMITIVES, MeshError, Param, TriMesh, load_mesh, make_primitive
-from .model import Model
+from .model import Collisions, Model
 
 __all__ = [
     "DEFAULT_STIFFNESS",
@@ -102,7 +102,15 @@ MAX_OBJECTS = 1_000_000
 
 _MISSING = object()
 
-_TOP_KEYS = ("simulation", "ground", "objects")
+_TOP_KEYS = ("simulation", "ground", "collisions", "colliders", "objects")
+_COLLISIONS_KEYS = ("thickness", "restitution", "friction", "resolution")
+_COLLIDER_KEYS = {
+    "plane": ("point", "normal"),
+    "sphere": ("center", "radius"),
+    "box": ("center", "extents", "rotation"),
+    "mesh": ("mesh", "position", "rotation", "scale", "search"),
+}
+_COLLIDER_COMMON = ("type", "name", "restitution", "friction")
 _SIMULATION_KEYS = ("fps", "substeps", "frames", "gravity", "precision", "polar", "polar_iterations")
 _GROUND_KEYS = ("height", "restitution", "friction", "half_size")
 _OBJECT_KEYS = (
@@ -162,6 +170,23 @@ class GroundSettings:
 
 
 @dataclass(frozen=True, eq=False)
+class ColliderSpec:
+    """One ``[[colliders]]`` table: a static collider.
+
+    Attributes:
+        type: ``"plane"``, ``"sphere"``, ``"box"`` or ``"mesh"``.
+        name: USD prim name.
+        params: the builder's arguments for this type (see ``ModelBuilder.add_*``).
+        key: where it came from in the file, e.g. ``"colliders[1]"``.
+    """
+
+    type: str
+    name: str
+    params: dict
+    key: str
+
+
+@dataclass(frozen=True, eq=False)
 class ObjectSpec:
     """One object of a scene, after ``copies`` are expanded.
 
@@ -209,6 +234,8 @@ class Scene:
         simulation: the ``[simulation]`` settings.
         ground: the ``[ground]`` settings, or None for no ground.
         objects: every object, copies expanded, in file order.
+        collisions: the ``[collisions]`` settings (objects collide), or None.
+        colliders: the static colliders, in file order.
     """
 
     file: str
@@ -216,6 +243,8 @@ class Scene:
     simulation: SimulationSettings
     ground: GroundSettings | None
     objects: list[ObjectSpec]
+    collisions: Collisions | None = None
+    colliders: list[ColliderSpec] = field(default_factory=list)
 
     @property
     def vertex_count(self) -> int:
@@ -240,6 +269,20 @@ class Scene:
         if self.ground is not None:
             g = self.ground
             builder.set_ground(g.height, g.restitution, g.friction)
+        if self.collisions is not None:
+            c = self.collisions
+            builder.set_collisions(c.thickness, c.restitution, c.friction, c.resolution)
+        add = {
+            "plane": builder.add_plane,
+            "sphere": builder.add_sphere_collider,
+            "box": builder.add_box_collider,
+            "mesh": builder.add_mesh_collider,
+        }
+        for col in self.colliders:
+            try:
+                add[col.type](**col.params, name=col.name)
+            except ValueError as exc:
+                raise SceneError(self.file, col.key, str(exc)) from exc
         for obj in self.objects:
             try:
                 builder.add_object(
@@ -542,6 +585,9 @@ class _Reader:
         simulation = self.simulation(sim_table) if sim_table is not None else SimulationSettings()
         ground_table = top.table("ground", _GROUND_KEYS)
         ground = self.ground(ground_table) if ground_table is not None else None
+        collisions_table = top.table("collisions", _COLLISIONS_KEYS)
+        collisions = self.collisions(collisions_table) if collisions_table is not None else None
+        colliders = self.colliders(data.get("colliders", []))
 
         entries = data.get("objects", _MISSING)
         if entries is _MISSING:
@@ -555,7 +601,64 @@ class _Reader:
             objects.extend(self.objects(_Table(self, entry, f"objects[{index}]", _OBJECT_KEYS), index))
             if len(objects) > MAX_OBJECTS:
                 self.fail(f"objects[{index}]", f"the scene has more than {MAX_OBJECTS} objects")
-        return Scene(file=self.file, path=path, simulation=simulation, ground=ground, objects=objects)
+        return Scene(
+            file=self.file, path=path, simulation=simulation, ground=ground, objects=objects,
+            collisions=collisions, colliders=colliders,
+        )  # fmt: skip
+
+    def collisions(self, t: _Table) -> Collisions:
+        d = Collisions()
+        return Collisions(
+            thickness=t.number("thickness", d.thickness, ge=0.0, unit="m"),
+            restitution=t.number("restitution", d.restitution, ge=0.0, le=1.0),
+            friction=t.number("friction", d.friction, ge=0.0),
+            resolution=t.integer("resolution", d.resolution, ge=4),
+        )
+
+    def colliders(self, entries: Any) -> list[ColliderSpec]:
+        if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+            self.fail("colliders", f"must be an array of tables ([[colliders]]), {_got(entries)}")
+        out = []
+        for index, entry in enumerate(entries):
+            key = f"colliders[{index}]"
+            kind = entry.get("type", _MISSING)
+            if kind is _MISSING:
+                self.fail(key, f"needs type = one of {', '.join(_show(k) for k in _COLLIDER_KEYS)}")
+            if not isinstance(kind, str) or kind not in _COLLIDER_KEYS:
+                self.fail(
+                    f"{key}.type",
+                    f"must be one of {', '.join(_show(k) for k in _COLLIDER_KEYS)}, got {_show(kind)}",
+                )
+            t = _Table(self, entry, key, _COLLIDER_COMMON + _COLLIDER_KEYS[kind])
+            name = t.string("name", f"{kind}_{index}")
+            params = {
+                "restitution": t.number("restitution", 0.4, ge=0.0, le=1.0),
+                "friction": t.number("friction", 0.5, ge=0.0),
+            }
+            if kind == "plane":
+                params["point"] = t.vec3("point", [0.0, 0.0, 0.0], unit="m")
+                params["normal"] = t.vec3("normal")
+            elif kind == "sphere":
+                params["center"] = t.vec3("center", unit="m")
+                params["radius"] = t.number("radius", gt=0.0, unit="m")
+            elif kind == "box":
+                params["center"] = t.vec3("center", unit="m")
+                params["half_extents"] = tuple(
+                    0.5 * e for e in t.vec3("extents", scalar_ok=True, gt=0.0, unit="m")
+                )
+                params["rotation"] = _euler_xyz_deg(t.vec3("rotation", [0.0, 0.0, 0.0], unit="deg"))
+            else:
+                mesh, _ = self.mesh(t)
+                params.update(
+                    vertices=mesh.vertices,
+                    faces=mesh.faces,
+                    position=t.vec3("position", [0.0, 0.0, 0.0], unit="m"),
+                    rotation=_euler_xyz_deg(t.vec3("rotation", [0.0, 0.0, 0.0], unit="deg")),
+                    scale=t.vec3("scale", 1.0, scalar_ok=True, gt=0.0),
+                    search=t.number("search", 0.1, gt=0.0, unit="m"),
+                )
+            out.append(ColliderSpec(kind, name, params, key))
+        return out
 
     def simulation(self, t: _Table) -> SimulationSettings:
         d = SimulationSettings()

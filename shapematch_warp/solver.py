@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .kernels.collide import apply_kernel, collide_kernel
 from .kernels.polar import POLAR_METHODS
 from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
 from .kernels.types import types_for
@@ -117,6 +118,7 @@ class Solver:
             quadratic=model.has_quadratic,
             ground=model.ground is not None,
             colliders=len(model.collider_specs) > 0,
+            collisions=model.collisions is not None,
             pins=model.has_pins,
             clusters=model.has_clusters,
             plasticity=model.has_plasticity,
@@ -165,8 +167,56 @@ class Solver:
         self._pool = ThreadPoolExecutor(len(self.shards) - 1) if len(self.shards) > 1 else None
         self._launches: dict[tuple, list] = {}
         self._graphs: dict[tuple, list] = {}
+        self._setup_contacts()
         # Compile (or load from the kernel cache) now, before any thread launches.
         wp.load_module(self.kernel.module, device=self.device)
+        if self._contacts is not None:
+            wp.load_module(self._collide.module, device=self.device)
+            wp.load_module(self._count.module, device=self.device)
+            wp.load_module(self._apply.module, device=self.device)
+
+    def _setup_contacts(self) -> None:
+        """Object-object contact buffers, the broad-phase BVH and kernels (collisions only)."""
+        m = self.model
+        st = types_for(m.scalar)
+        ct = types_for(self._compute)
+        with wp.ScopedDevice(self.device):
+            if m.collisions is None:
+                self._contacts = None
+                self._frame_out = [
+                    wp.zeros(1, dtype=wp.vec3f), wp.zeros(1, dtype=wp.vec3f),
+                    wp.zeros(1, dtype=st.vec3), wp.zeros(1, dtype=st.mat33),
+                ]  # fmt: skip
+                return
+            starts = m.host_object_vertex_start
+            x0 = m.initial_positions
+            lo = np.minimum.reduceat(x0, starts[:-1], axis=0)
+            hi = np.maximum.reduceat(x0, starts[:-1], axis=0)
+            lower = wp.array(lo, dtype=wp.vec3f)
+            upper = wp.array(hi, dtype=wp.vec3f)
+            self._frame_out = [
+                lower,
+                upper,
+                wp.zeros(m.object_count, dtype=st.vec3),
+                wp.zeros(m.object_count, dtype=st.mat33),
+            ]
+            self._bvh = wp.Bvh(lower, upper)
+            k = len(self.shards)
+            self._contact_dx = wp.zeros((k, m.vertex_count), dtype=ct.vec3)
+            self._contact_dv = wp.zeros((k, m.vertex_count), dtype=ct.vec3)
+            self._contact_n = wp.zeros((k, m.vertex_count), dtype=self._compute)
+            self._object_dx = wp.zeros((k, m.object_count), dtype=ct.vec3)
+            self._object_dv = wp.zeros((k, m.object_count), dtype=ct.vec3)
+            self._object_n = wp.zeros((k, m.object_count), dtype=self._compute)
+            self._vertex_object = wp.array(
+                np.repeat(np.arange(m.object_count, dtype=np.int32), np.diff(starts)), dtype=wp.int32
+            )
+            self._contacts = m.collisions
+        self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
+        self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
+        self._apply = apply_kernel(
+            m.scalar, self._compute, len(self.shards), m.ground is not None, len(m.collider_specs) > 0
+        )
 
     def _shard_launches(self, state: State) -> list:
         """Recorded launches of every shard, bound to ``state``'s arrays (cached)."""
@@ -185,15 +235,65 @@ class Solver:
                     m.colliders,
                     first, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed),
                     state.x, state.v, state.group_rotation, state.group_plastic,
-                    self.vertex_goal_sum,
+                    self.vertex_goal_sum, *self._frame_out,
                     d.centroid, d.apq, d.rotation, d.transform, d.goal,
                 ]  # fmt: skip
                 launches.append(
                     wp.launch(self.kernel, dim=count, inputs=inputs, device=self.device, record_cmd=True)
                 )
+            contact = self._contact_launches(state) if self._contacts is not None else None
             # Keep the state alive with its launches, so that its ids are not reused.
-            self._launches[key] = launches = [launches, state]
+            self._launches[key] = launches = [launches, state, contact]
         return launches[0]
+
+    def _contact_launches(self, state: State) -> tuple[list, list]:
+        """Recorded narrow-phase and apply launches of every shard, bound to ``state``."""
+        m, s, c = self.model, self._compute, self._contacts
+        lower, upper, center, frame = self._frame_out
+        starts = m.host_object_vertex_start
+        count_pass, collide, apply = [], [], []
+        for k, (first, count) in enumerate(self.shards):
+            inputs = [
+                m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims, m.grid_offset,
+                m.grid_distance, m.grid_nearest, m.object_mass, m.vertex_mass, m.vertex_pinned,
+                s(c.thickness), s(c.restitution), s(c.friction),
+                first, s(self.dt), s(self.bounce_speed), self._bvh.id,
+                state.x, state.v, lower, upper, center, frame,
+                k, self._contact_dx, self._contact_dv, self._contact_n,
+                self._object_dx, self._object_dv, self._object_n,
+            ]  # fmt: skip
+            count_pass.append(
+                wp.launch(self._count, dim=count, inputs=inputs, device=self.device, record_cmd=True)
+            )
+            collide.append(
+                wp.launch(self._collide, dim=count, inputs=inputs, device=self.device, record_cmd=True)
+            )
+            v0, v1 = int(starts[first]), int(starts[first + count])
+            inputs = [
+                s(self._ground[0]), s(self._ground[1]), s(self._ground[2]), m.colliders,
+                v0, s(self.dt), s(self.bounce_speed), self._vertex_object,
+                self._contact_dx, self._contact_dv, self._contact_n, self._object_dx, self._object_dv,
+                state.x, state.v,
+            ]  # fmt: skip
+            apply.append(
+                wp.launch(self._apply, dim=v1 - v0, inputs=inputs, device=self.device, record_cmd=True)
+            )
+        return count_pass, collide, apply
+
+    def _substep_with_contacts(self, state: State) -> None:
+        steps = self._shard_launches(state)
+        key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
+        count_pass, collide, apply = self._launches[key][2]
+        run = self._run_shards
+        run(lambda launch: launch.launch(), steps)
+        self._bvh.refit()
+        # Per-object sums are small: cleared here, not per vertex.
+        self._object_dx.zero_()
+        self._object_dv.zero_()
+        self._object_n.zero_()
+        run(lambda launch: launch.launch(), count_pass)
+        run(lambda launch: launch.launch(), collide)
+        run(lambda launch: launch.launch(), apply)
 
     def _run_shards(self, fn, items) -> None:
         if self._pool is None:
@@ -206,6 +306,9 @@ class Solver:
 
     def step(self, state: State) -> None:
         """Advances ``state`` by one substep of length ``dt``, in place."""
+        if self._contacts is not None:
+            self._substep_with_contacts(state)
+            return
         self._run_shards(lambda launch: launch.launch(), self._shard_launches(state))
 
     def advance(self, state: State, substeps: int) -> None:
@@ -215,6 +318,12 @@ class Solver:
         (state, substeps) pair is seen, then replayed.
         """
         if substeps < 1:
+            return
+        if self._contacts is not None:
+            # The broad phase's BVH is refitted on the host between launches,
+            # so contact substeps are launched one by one, not captured.
+            for _ in range(substeps):
+                self._substep_with_contacts(state)
             return
         key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic), substeps)
         graphs = self._graphs.get(key)

@@ -1,7 +1,9 @@
 """The CUDA path compiles on a machine without a GPU (NVRTC, ahead of time).
 
-Every production variant of every kernel, in both precisions, for sm_75
-(Turing) and sm_90 (Hopper). The cubins go to a folder under Warp's kernel
+Every kernel in both precisions, for sm_75 (Turing) and sm_90 (Hopper): the
+step kernel with no feature, each feature alone, every pair of features and
+all of them, for each polar method (all 2^8 x 3 combinations would take
+about 45 minutes here), and the contact and streaming kernels. The cubins go to a folder under Warp's kernel
 cache, so a second run only checks that they are there. The variants are
 compiled in one worker process per CPU core.
 """
@@ -12,7 +14,13 @@ from multiprocessing import get_context
 
 import warp as wp
 
-from shapematch_warp.kernels.shape_match import all_step_features, step_kernel
+from shapematch_warp.kernels.collide import apply_kernel, collide_kernel
+from shapematch_warp.kernels.shape_match import (
+    FEATURE_FLAGS,
+    all_step_features,
+    pairwise_step_features,
+    step_kernel,
+)
 from shapematch_warp.kernels.stream import stream_kernel
 
 ARCHS = [75, 90]
@@ -26,11 +34,18 @@ def _aot_dir() -> str:
 def _compile_chunk(jobs) -> list[str]:
     """Compiles (kind, precision, features index) jobs; returns the artifact paths."""
     wp.config.quiet = True
-    variants = all_step_features()
+    variants = pairwise_step_features()
     out = []
     for kind, precision, index in jobs:
         scalar = PRECISIONS[precision]
-        kernel = stream_kernel(scalar) if kind == "stream" else step_kernel(scalar, variants[index])
+        if kind == "stream":
+            kernel = stream_kernel(scalar)
+        elif kind == "collide":
+            kernel = collide_kernel(scalar, wp.float64, bool(index))
+        elif kind == "apply":
+            kernel = apply_kernel(scalar, wp.float64, 2, bool(index), bool(index))
+        else:
+            kernel = step_kernel(scalar, variants[index])
         paths = wp.compile_aot_module(kernel.module, arch=ARCHS, module_dir=_aot_dir())
         assert len(paths) == len(ARCHS), (kind, precision, index, paths)
         out += [str(p) for p in paths]
@@ -38,12 +53,15 @@ def _compile_chunk(jobs) -> list[str]:
 
 
 def test_every_kernel_variant_compiles_for_cuda():
-    variants = all_step_features()
-    # 6 on/off features (linear, quadratic, ground, pins, clusters, plasticity) x 3 polar methods.
-    assert len(variants) == 2**6 * 3
-    assert len(set(variants)) == len(variants)
+    n = len(FEATURE_FLAGS)
+    assert len(set(all_step_features())) == 2**n * 3
+    variants = pairwise_step_features()
+    assert len(set(variants)) == len(variants) == (1 + n + n * (n - 1) // 2 + 1) * 3
+    for a in FEATURE_FLAGS:
+        for b in FEATURE_FLAGS:
+            assert any(getattr(f, a) and getattr(f, b) for f in variants), (a, b)
     jobs = [("step", p, i) for p in PRECISIONS for i in range(len(variants))]
-    jobs += [("stream", p, -1) for p in PRECISIONS]
+    jobs += [(kind, p, on) for kind in ("stream", "collide", "apply") for p in PRECISIONS for on in (0, 1)]
     workers = max(1, min(os.cpu_count() or 1, 4))
     chunks = [jobs[k::workers] for k in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:

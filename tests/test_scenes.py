@@ -20,7 +20,14 @@ from shapematch_warp.scene import load_scene
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 # Frames each test run writes after frame 0: a few, to stay fast.
-FRAMES = {"three_shapes": 8, "models_compared": 8, "many_bouncing": 3, "bar_clusters": 8, "plastic_drop": 8}
+FRAMES = {
+    "three_shapes": 8,
+    "models_compared": 8,
+    "many_bouncing": 3,
+    "bar_clusters": 8,
+    "plastic_drop": 8,
+    "pile": 3,
+}
 
 
 def test_every_shipped_scene_is_covered():
@@ -43,8 +50,11 @@ def test_scene_writes_a_sound_animation(tmp_path, name):
     world = stage.GetPrimAtPath("/World")
     meshes = [UsdGeom.Mesh(p) for p in world.GetChildren() if p.IsA(UsdGeom.Mesh)]
     ground = [m for m in meshes if m.GetPrim().GetName() == "Ground"]
-    bodies = [m for m in meshes if m.GetPrim().GetName() != "Ground"]
+    # Animated meshes are the objects; the ground and the colliders are static.
+    bodies = [m for m in meshes if m.GetPointsAttr().GetNumTimeSamples() > 0]
+    static = [m.GetPrim().GetName() for m in meshes if m.GetPointsAttr().GetNumTimeSamples() == 0]
     assert len(ground) == (scene.ground is not None)
+    assert sorted(static) == sorted(["Ground"] * len(ground) + [c.name for c in scene.colliders])
     # One prim per object, in order, with the object's mesh.
     assert len(bodies) == len(scene.objects)
     assert [m.GetPrim().GetName() for m in bodies] == [o.name for o in scene.objects]

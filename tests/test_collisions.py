@@ -1,0 +1,128 @@
+"""Objects that touch: object-object contact and static colliders together."""
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+import warp as wp
+from penetration import penetration_depths
+
+from shapematch_warp import Material, ModelBuilder, Solver
+from shapematch_warp.meshes import make_primitive
+from shapematch_warp.scene import parse_scene
+
+wp.config.log_level = wp.LOG_WARNING
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+THICKNESS = 0.01
+
+
+def _slices(model):
+    s = model.host_object_vertex_start
+    return [slice(s[k], s[k + 1]) for k in range(model.object_count)]
+
+
+@pytest.mark.parametrize("substeps", [8, 2])
+def test_head_on_spheres_do_not_interpenetrate_and_keep_momentum(substeps):
+    ball = make_primitive("icosphere", subdivisions=3, radius=0.5)
+    b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    b.set_collisions(thickness=THICKNESS, restitution=1.0, friction=0.0)
+    for sign in (-1.0, 1.0):
+        b.add_object(ball.vertices, ball.faces, Material(model="quadratic", stiffness=2e4, beta=0.3),
+                     position=(0.7 * sign, 0.0, 1.0), velocity=(-10.0 * sign, 0.0, 0.0))  # fmt: skip
+    model = b.finalize("cpu")
+    state = model.state()
+    solver = Solver(model, 1.0 / (60 * substeps))
+    sa, sb = _slices(model)
+    m = model.vertex_mass.numpy().astype(np.float64)
+    worst = 0.0
+    for _ in range(30 * substeps):  # 0.5 s
+        solver.step(state)
+        x = state.x.numpy().astype(np.float64)
+        worst = max(
+            worst,
+            penetration_depths(x[sa], x[sb], ball.faces).max(),
+            penetration_depths(x[sb], x[sa], ball.faces).max(),
+        )
+    v = state.v.numpy().astype(np.float64)
+    pa, pb = (m[sa] @ v[sa])[0], (m[sb] @ v[sb])[0]
+    assert worst <= THICKNESS, worst
+    # They bounced back (restitution 1): measured 9.5 of 10 kg m/s at 8
+    # substeps, 6.6 at 2; the rest of the energy stays in the wobble.
+    assert pa < -5.0 and pb > 5.0, (pa, pb)
+    assert abs(pa + pb) <= 0.01 * 10.0, (pa, pb)  # momentum along the line of centres
+
+
+def _small_pile(objects_per_kind=(3, 3, 2)):
+    text = (SCENES / "pile.toml").read_text()
+    for kind, n in zip(("ball", "cube", "pill"), objects_per_kind, strict=True):
+        start = text.index(f'name = "{kind}"')
+        a = text.index("count = [", start)
+        b = text.index("]", a)
+        text = text[:a] + f"count = [{n}, {n}, 2" + text[b:]
+    return parse_scene(text, file="pile-small.toml", base_dir=SCENES)
+
+
+def test_pile_stays_apart_at_every_frame():
+    scene = _small_pile()
+    assert 30 <= len(scene.objects) <= 60
+    model = scene.build(device="cpu")
+    solver = scene.make_solver(model)
+    state = model.state()
+    slices = _slices(model)
+    faces = model.object_faces
+    boxes = [(c.position, c.size) for c in model.collider_specs]
+    worst_share = 0.0
+    for _frame in range(120):  # 2 s
+        solver.advance(state, scene.simulation.substeps)
+        x = state.x.numpy().astype(np.float64)
+        assert np.all(np.isfinite(x))
+        deep = np.zeros(len(x), bool)
+        lo = np.array([x[s].min(axis=0) for s in slices])
+        hi = np.array([x[s].max(axis=0) for s in slices])
+        for a, sa in enumerate(slices):
+            for b, sb in enumerate(slices):
+                if a != b and np.all(lo[a] <= hi[b]) and np.all(lo[b] <= hi[a]):
+                    deep[sa] |= penetration_depths(x[sa], x[sb], faces[b]) > THICKNESS
+        for center, half in boxes:
+            deep |= np.min(half - np.abs(x - center), axis=1) > THICKNESS
+        worst_share = max(worst_share, deep.mean())
+    assert worst_share < 1e-3, worst_share
+    # They piled up inside the container, on its floor.
+    assert x[:, 2].min() > -THICKNESS
+    assert np.abs(x[:, :2]).max() < 3.0 + THICKNESS
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: a stack of 5 soft boxes creeps sideways and leans (measured 4.9 cm in the third second "
+    "at 16 substeps, 41 cm at 2): contact normals near the boxes' edges come from the rest-shape distance "
+    "grid and push sideways; issue 5 stays open for it",
+)
+@pytest.mark.parametrize("substeps", [2, 16])
+def test_stack_of_boxes_comes_to_rest(substeps):
+    box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
+    b = ModelBuilder()
+    b.set_ground(0.0, 0.0, 0.8)
+    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.8)
+    for k in range(5):
+        b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=3.0),
+                     position=(0.0, 0.0, 0.2 + k * (0.4 + 2 * THICKNESS)))  # fmt: skip
+    model = b.finalize("cpu")
+    state = model.state()
+    solver = Solver(model, 1.0 / (60 * substeps))
+    solver.advance(state, 120 * substeps)  # 2 s to settle
+    x1 = state.x.numpy().astype(np.float64)
+    solver.advance(state, 60 * substeps)  # 1 s more
+    x2 = state.x.numpy().astype(np.float64)
+    v = state.v.numpy().astype(np.float64)
+    slices = _slices(model)
+    # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
+    assert np.abs(x2 - x1).max() < 5e-3, np.abs(x2 - x1).max()
+    assert np.abs(v).max() < 0.05, np.abs(v).max()
+    # Still a stack: each box above the one below, none sunk into another.
+    tops = [x2[s][:, 2].max() for s in slices]
+    assert all(b > a + 0.3 for a, b in itertools.pairwise(tops)), tops
+    for a in range(4):
+        assert penetration_depths(x2[slices[a + 1]], x2[slices[a]], box.faces).max() <= THICKNESS
