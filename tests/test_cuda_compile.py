@@ -41,7 +41,7 @@ def _compile_chunk(jobs) -> list[str]:
         if kind == "stream":
             kernel = stream_kernel(scalar)
         elif kind == "collide":
-            kernel = collide_kernel(scalar, wp.float64, bool(index))
+            kernel = collide_kernel(scalar, wp.float64, bool(index), bool(index), 2)
         elif kind == "apply":
             kernel = apply_kernel(scalar, wp.float64, 2, bool(index), bool(index))
         else:
