@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -166,6 +167,8 @@ class Solver:
             self.shards = [(0, model.object_count)]
         self._pool = ThreadPoolExecutor(len(self.shards) - 1) if len(self.shards) > 1 else None
         self._launches: dict[tuple, list] = {}
+        # Wall time [s] of the substep stages, with object-object contacts (CPU launches are synchronous).
+        self.phase_seconds = {"step": 0.0, "contacts": 0.0}
         self._graphs: dict[tuple, list] = {}
         self._setup_contacts()
         # Compile (or load from the kernel cache) now, before any thread launches.
@@ -285,7 +288,9 @@ class Solver:
         key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
         count_pass, collide, apply = self._launches[key][2]
         run = self._run_shards
+        t0 = time.perf_counter()
         run(lambda launch: launch.launch(), steps)
+        t1 = time.perf_counter()
         self._bvh.refit()
         # Per-object sums are small: cleared here, not per vertex.
         self._object_dx.zero_()
@@ -294,6 +299,9 @@ class Solver:
         run(lambda launch: launch.launch(), count_pass)
         run(lambda launch: launch.launch(), collide)
         run(lambda launch: launch.launch(), apply)
+        t2 = time.perf_counter()
+        self.phase_seconds["step"] += t1 - t0
+        self.phase_seconds["contacts"] += t2 - t1
 
     def _run_shards(self, fn, items) -> None:
         if self._pool is None:

@@ -1,0 +1,107 @@
+"""Collision benchmark: piles of 100, 1000 and 10 000 objects (``shapematch bench --pile``).
+
+Mixed balls, cubes and pills (the shapes of ``scenes/pile.toml``) are
+dropped into an open box of static colliders sized to the object count, so
+that the pile's density is the same at every size; after it has settled
+for ``settle`` frames, a few frames are timed. Reported per size: the cost
+per object-step [µs] (wall time per substep / objects), its ratio to the
+smallest size (the goal: within 2x from 100 to 10 000, i.e. the cost grows
+with the touching pairs, not with their square), and the share of the
+substep spent in object-object contact (broad phase, both narrow-phase
+passes, applying). Machines here are noisy: compare within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+from .builder import Material, ModelBuilder
+from .meshes import make_primitive
+from .solver import Solver
+
+
+def build_pile(count: int, device=None, seed: int = 0):
+    """``count`` objects above an open box of static colliders, colliding with each other."""
+    shapes = [
+        make_primitive("icosphere", subdivisions=1, radius=0.2),
+        make_primitive("box", extents=[0.3, 0.3, 0.3], subdivisions=2),
+        make_primitive("capsule", radius=0.1, height=0.25, segments=8, cap_rings=2),
+    ]
+    side = math.ceil(math.sqrt(count / 3.0))  # 3 layers of objects in the air
+    half = 0.55 * side / 2 + 0.3
+    b = ModelBuilder()
+    b.set_ground(0.0, 0.2, 0.6)
+    b.set_collisions(thickness=0.01, restitution=0.2, friction=0.5, resolution=24)
+    for cx, cy, ex, ey in [
+        (half, 0, 0.1, half),
+        (-half, 0, 0.1, half),
+        (0, half, half, 0.1),
+        (0, -half, half, 0.1),
+    ]:
+        b.add_box_collider((cx, cy, 1.25), (ex, ey, 1.25), friction=0.5)
+    rng = np.random.default_rng(seed)
+    mat = Material(model="quadratic", stiffness=3e4, beta=0.4, damping=2.0)
+    for k in range(count):
+        i, j, layer = k % side, (k // side) % side, k // (side * side)
+        mesh = shapes[k % 3]
+        pos = (0.55 * (i - (side - 1) / 2), 0.55 * (j - (side - 1) / 2), 0.4 + 0.55 * layer)
+        q = rng.normal(size=4)
+        b.add_object(mesh.vertices, mesh.faces, mat, position=pos, rotation=q / np.linalg.norm(q))
+    return b.finalize(device=device)
+
+
+def measure(count: int, substeps: int, settle: int, frames: int) -> dict:
+    """Settles a pile of ``count`` objects, then times ``frames`` frames."""
+    model = build_pile(count)
+    solver = Solver(model, 1.0 / (60 * substeps))
+    state = model.state()
+    for _ in range(settle):
+        solver.advance(state, substeps)
+    solver.phase_seconds = {"step": 0.0, "contacts": 0.0}
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        solver.advance(state, substeps)
+    wall = time.perf_counter() - t0
+    solver.close()
+    steps = frames * substeps
+    return {
+        "objects": count,
+        "vertices": model.vertex_count,
+        "us_per_object_step": 1e6 * wall / steps / count,
+        "vertex_steps_per_s": model.vertex_count * steps / wall,
+        "contact_share": solver.phase_seconds["contacts"] / max(1e-12, sum(solver.phase_seconds.values())),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the pile benchmark and prints a Markdown table."""
+    p = argparse.ArgumentParser(prog="shapematch bench --pile", description=__doc__.split("\n")[0])
+    p.add_argument("--sizes", default="100,1000,10000", help="object counts, comma separated")
+    p.add_argument("--substeps", type=int, default=8)
+    p.add_argument("--settle", type=int, default=30, help="frames before timing (the pile forms)")
+    p.add_argument("--frames", type=int, default=5, help="frames timed")
+    args = p.parse_args(argv)
+    wp.config.log_level = wp.LOG_WARNING
+    rows = [measure(int(n), args.substeps, args.settle, args.frames) for n in args.sizes.split(",")]
+    base = rows[0]["us_per_object_step"]
+    print(
+        "| objects | vertices | cost per object-step [µs] | vs smallest | M vertex-steps/s | share in contacts |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(
+            f"| {r['objects']} | {r['vertices']} | {r['us_per_object_step']:.2f} | "
+            f"{r['us_per_object_step'] / base:.2f} | {r['vertex_steps_per_s'] / 1e6:.1f} "
+            f"| {r['contact_share']:.0%} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
