@@ -90,9 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     rows = [measure(int(n), args.substeps, args.settle, args.frames) for n in args.sizes.split(",")]
     base = rows[0]["us_per_object_step"]
-    print(
-        "| objects | vertices | cost per object-step [µs] | vs smallest | M vertex-steps/s | share in contacts |"
-    )
+    header = "| objects | vertices | cost per object-step [µs] | vs smallest | M vertex-steps/s |"
+    print(header + " share in contacts |")
     print("|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(
