@@ -11,11 +11,18 @@ measured in one process against two baselines run alternately with it
 
 A row's throughput is the best of several repetitions of one frame
 (``substeps`` substeps), in vertex-steps/s.
+
+``--features`` measures instead what compiling out unused features is worth:
+the same feature-free objects (no ground, pins, clusters or plasticity) with
+the kernel variant the Solver picks for them, and with the variant that has
+every feature flag on (features present but inert: a ground far below, no
+pinned vertex, one group per object, no plastic flow), launched the same way.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -27,6 +34,7 @@ import warp as wp
 from .builder import Clusters, Material, ModelBuilder, quad_coords
 from .kernels.stream import stream_kernel
 from .meshes import make_primitive
+from .model import Ground
 from .solver import Solver
 
 
@@ -197,6 +205,81 @@ def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str,
     return row
 
 
+@dataclass
+class FeatureRow:
+    """Throughput [vertex-steps/s] of feature-free objects with the bare and the all-features kernel."""
+
+    name: str
+    objects: int
+    vertices_per_object: int
+    model: str
+    bare: float = math.nan
+    all_features: float = math.nan
+
+
+def with_inert_features(model):
+    """``model`` flagged with every feature (ground, pins, clusters, plasticity), none of them acting.
+
+    The ground lies far below anything, no vertex is pinned, every object is
+    one group and nothing is plastic, so a Solver built on it runs the
+    all-features kernel variant on the same physics. The arrays that the
+    variant reads per vertex or group are given their full size.
+    """
+    with wp.ScopedDevice(model.device):
+        pinned = wp.zeros(model.vertex_count, dtype=wp.uint8)
+    return dataclasses.replace(
+        model,
+        ground=Ground(height=-1.0e30, restitution=0.0, friction=0.0),
+        vertex_pinned=pinned,
+        has_pins=True,
+        has_clusters=True,
+        has_plasticity=True,
+    )
+
+
+def measure_features(
+    row: FeatureRow, substeps: int, repeats: int, polar: str, threads: int | None
+) -> FeatureRow:
+    """Fills ``row``: the Solver's own variant and the all-features variant, measured alternately."""
+    subdiv = {42: 1, 162: 2, 642: 3}[row.vertices_per_object]
+    bare_model = build_icospheres(row.objects, subdiv, row.model, ground=False)
+    dt = 1.0 / (60 * substeps)
+    runs = []
+    for model in (bare_model, with_inert_features(bare_model)):
+        solver = Solver(model, dt, polar=polar, threads=threads)
+        state = model.state()
+        solver.advance(state, substeps)  # capture the graph and warm up
+        runs.append((solver, state, model))
+    f0, f1 = runs[0][0].features, runs[1][0].features
+    assert not (f0.ground or f0.pins or f0.clusters or f0.plasticity)
+    assert f1.ground and f1.pins and f1.clusters and f1.plasticity
+    vs = bare_model.vertex_count * substeps
+    rates = [[], []]
+    for _ in range(3):  # alternate, so that both see the same machine load
+        for k, (solver, state, model) in enumerate(runs):
+            state.assign(model.state())
+            rates[k].append(_best_rate(lambda s=solver, st=state: s.advance(st, substeps), vs, repeats))
+    row.bare, row.all_features = max(rates[0]), max(rates[1])
+    for solver, _, _ in runs:
+        solver.close()
+    return row
+
+
+def format_feature_table(rows: list[FeatureRow]) -> str:
+    """Markdown table of the feature comparison rows."""
+    lines = [
+        "| case | objects x vertices | model | feature-free kernel [M vertex-steps/s] "
+        "| all features compiled in [M/s] | feature-free / all |",
+        "|---|---|---|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.name} | {r.objects} x {r.vertices_per_object} | {r.model} | {r.bare / 1e6:.1f} "
+            f"| {r.all_features / 1e6:.1f} | {r.bare / r.all_features:.2f} |"
+        )
+    return "\n".join(lines)
+
+
 def format_table(rows: list[Row]) -> str:
     """Markdown table of the rows."""
     lines = [
@@ -225,6 +308,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy baseline (slow)")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
     p.add_argument("--only", default=None, help="run only rows whose name contains this")
+    p.add_argument(
+        "--features",
+        action="store_true",
+        help="compare the feature-free kernel with the all-features one on feature-free objects",
+    )
     args = p.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     if args.device:
@@ -233,6 +321,22 @@ def main(argv: list[str] | None = None) -> int:
     if args.objects:
         big = small = args.objects
     models = ("rigid", "linear", "quadratic")
+    if args.features:
+        frows = [FeatureRow("large objects", big, 642, m) for m in models] + [
+            FeatureRow("many small objects", small, 42, m) for m in models
+        ]
+        if args.only:
+            frows = [r for r in frows if args.only in r.name]
+        print(f"device {wp.get_device()}, polar {args.polar}, {args.substeps} substeps", file=sys.stderr)
+        for r in frows:
+            measure_features(r, args.substeps, args.repeats, args.polar, args.threads)
+            print(
+                f"  {r.name}: {r.objects} x {r.vertices_per_object} {r.model}: {r.bare / 1e6:.1f} M/s "
+                f"bare, {r.all_features / 1e6:.1f} M/s all features",
+                file=sys.stderr,
+            )
+        print(format_feature_table(frows))
+        return 0
     rows = (
         [Row("large objects", big, 642, model) for model in models]
         + [Row("many small objects", small, 42, model) for model in models]

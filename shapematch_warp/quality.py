@@ -21,13 +21,32 @@ __all__ = ["QUALITY_PRESETS", "apply_quality", "preset_substeps"]
 # on the frame rate).
 PRESET_FPS = 60.0
 
-# Measured by `shapematch tradeoff` on scenes/three_shapes.toml (3 quadratic
-# objects, 2012 vertices) and 96 objects of scenes/many_bouncing.toml (4864
-# vertices), 90 frames at 60 fps, one CPU thread; errors are against a float64
-# reference at 4096 substeps per frame, relative to each object's RMS rest
-# radius, RMS over all vertices and frames (docs/tradeoff.md has the table).
-# The time step dominates every other knob: at 8 substeps or fewer the
-# arithmetic knobs change the error by under 1%.
+# Measured by `shapematch tradeoff` (docs/tradeoff.md) on scenes/three_shapes.toml
+# (3 quadratic objects, 2012 vertices) and 96 objects of scenes/many_bouncing.toml
+# (4848 vertices), 90 frames at 60 fps, one CPU thread, against a float64 reference
+# at 4096 substeps per frame. Errors: RMS vertex distance over all frames / RMS rest
+# radius, for three_shapes as is (friction 0 in brackets), and at the first ground
+# contact; cost: wall time per simulated second.
+# - The substep count is the knob that matters: the error halves with each doubling
+#   (first order; at the first contact 0.085 L / substeps on three_shapes, 0.19 L /
+#   substeps on many_bouncing). At 8 substeps the arithmetic knobs change it by
+#   under 1% (svd and svd64 agree to 4 digits), except pure float32 (accumulate64
+#   False: 0.021 against 0.017, and 1.3x to 2.2x slower on quadratic objects, whose
+#   float32 products go denormal) and the iterative polar decomposition (its lag
+#   brakes every spin: 0.16 at 4 iterations, 0.53 at 1).
+# - 1 and 2 substeps saturate alpha = min(1, k h²) for these stiffnesses (k = 2e4
+#   and 3e4 1/s²; k h² = 5.6 and 1.4): a softer material, not only a coarser one.
+# - preview, 4 substeps: the coarsest without saturation up to k = 5.8e4 1/s²;
+#   three_shapes RMS 0.037 (0.023), 0.021 at contact, 0.0125 s per simulated second.
+#   svd: same error as svd64, and the float32 SVD is cheaper where objects are small.
+# - production, 8 substeps: RMS 0.017 (0.011), 0.011 at contact, 0.025 s/s (16
+#   substeps: 0.011 (0.005) for twice the cost). float32 storage: float64 was 14-29%
+#   faster on these cache-sized scenes but 7-19% slower on 1000 x 642 vertices, where
+#   memory traffic rules, and float32 is what a GPU runs fast.
+# - reference, 64 substeps in float64: RMS 0.0034 (0.0013), 0.0013 at contact,
+#   0.16 s/s. Ground friction keeps the RMS of scenes with sliding contact scattered
+#   around ~0.01 L however fine the step (the contact response does not converge in
+#   h; 0.011 at 16 and 32 substeps, 0.0034 at 64), which no setting here removes.
 QUALITY_PRESETS: dict[str, dict[str, Any]] = {
     "preview": {
         "substeps": 4,
