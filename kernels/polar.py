@@ -7,10 +7,11 @@ Three methods, one speed/accuracy knob (see ``tools/tradeoff.py``):
   badly conditioned inputs (measured against NumPy's float64 SVD).
 - ``"svd64"``: the same SVD promoted to float64 inside the kernel, rounded
   back; exact to the run's precision at ~3x the cost of ``"svd"``.
-- ``"iterative"``: Müller et al. 2016, "A Robust Method to Extract the
-  Rotational Part of Deformations": a fixed number of quaternion updates,
-  warm-started from the previous substep's rotation, so that a slowly
-  turning object converges in one or two iterations.
+- ``"iterative"``: a fixed number of quaternion updates warm-started from
+  the previous substep's rotation (after Müller et al. 2016, "A Robust
+  Method to Extract the Rotational Part of Deformations"), each a Newton
+  step on tr(Rᵀ A) with Müller's step as the fallback far from the
+  solution, so that a turning object converges in one or two iterations.
 
 All three are scale invariant: A is normalised by its largest entry first,
 because ``wp.svd3`` uses absolute thresholds and loses accuracy on the tiny
@@ -90,17 +91,30 @@ def polar_rotation_func(scalar, method: str, iterations: int = 4):
 
     @wp.func
     def polar(A: mat33, q_prev: quat):
-        An = wp.transpose(normalised(A))  # rows of An are the columns of A
+        An = normalised(A)
         q = q_prev
         for _ in range(n_iter):
-            Rt = wp.transpose(wp.quat_to_matrix(q))
-            omega = wp.cross(Rt[0], An[0]) + wp.cross(Rt[1], An[1]) + wp.cross(Rt[2], An[2])
-            denom = wp.abs(wp.dot(Rt[0], An[0]) + wp.dot(Rt[1], An[1]) + wp.dot(Rt[2], An[2]))
-            omega = omega * (scalar(1.0) / (denom + scalar(1.0e-9)))
+            # In the body frame, R <- R exp([w]x) maximises tr(Rᵀ A): with
+            # M = Rᵀ A the gradient is b = vee(M - Mᵀ) and the Hessian
+            # tr(M) I - sym(M). The Newton step converges quadratically; Müller
+            # 2016's step, b / tr(M), divides by about 3 where Newton divides
+            # by about 2, so it lags a turning object (a sphere spinning at
+            # 2.8 rad/s kept 59% of its angular momentum after 1 s with 4
+            # iterations). Far from the solution (Hessian not positive
+            # definite) Müller's step is the safe one; a step is capped at 1 rad.
+            R = wp.quat_to_matrix(q)
+            M = wp.transpose(R) * An
+            b = t.vec3(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1])
+            tr = M[0, 0] + M[1, 1] + M[2, 2]
+            H = tr * wp.identity(3, dtype=scalar) - scalar(0.5) * (M + wp.transpose(M))
+            m2 = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+            omega = b * (scalar(1.0) / (wp.abs(tr) + scalar(1.0e-9)))
+            if H[0, 0] > scalar(1.0e-6) and m2 > scalar(1.0e-6) and wp.determinant(H) > scalar(1.0e-6):
+                omega = wp.inverse(H) * b
             w = wp.length(omega)
-            if w < scalar(1.0e-9):
+            if w < scalar(1.0e-12):
                 break
-            q = wp.normalize(wp.quat_from_axis_angle(omega / w, w) * q)
+            q = wp.normalize(q * wp.quat_from_axis_angle(omega / w, wp.min(w, scalar(1.0))))
         return wp.quat_to_matrix(q), q
 
     return polar

@@ -297,7 +297,13 @@ def format_table(rows: list[Row]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Runs the benchmark and prints a Markdown table."""
+    """Runs the benchmark and prints a Markdown table (``--pile``: the collision benchmark)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--pile" in argv:
+        from .bench_pile import main as pile_main
+
+        argv.remove("--pile")
+        return pile_main(argv)
     p = argparse.ArgumentParser(prog="shapematch bench", description=__doc__.split("\n")[0])
     p.add_argument("--device", default=None, help="Warp device (default: Warp's default)")
     p.add_argument("--objects", type=int, default=None, help="override the object count of every row")

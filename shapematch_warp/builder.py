@@ -222,6 +222,11 @@ def _rest_shape(
     w = w / w.sum()
     com = w @ vertices
     rest = vertices - com
+    # Round-off of the centre of mass leaves offsets of ~1e-18 m where a
+    # symmetric mesh has exact zeros; their squares in the quadratic terms are
+    # float32 denormals, which made pure-float32 quadratic kernels 1.8x slower.
+    extent = float(np.ptp(vertices, axis=0).max()) if n > 1 else 1.0
+    rest[np.abs(rest) < 1e-12 * extent] = 0.0
     if clusters is None:
         groups = [_group(rest, w, None)]
         inv_count = None
@@ -252,6 +257,8 @@ def _group(rest: np.ndarray, w: np.ndarray, members: np.ndarray | None) -> _Grou
         rest, w = rest[members], w[members]
     mass = float(w.sum())
     center = (w @ rest) / mass
+    scale = float(np.abs(rest).max()) or 1.0
+    center[np.abs(center) < 1e-12 * scale] = 0.0
     q = rest - center
     aqq = np.einsum("i,ij,ik->jk", w, q, q)
     size = math.sqrt(max(np.trace(aqq) / mass, 0.0)) or 1.0
