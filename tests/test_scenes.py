@@ -80,23 +80,12 @@ def test_many_bouncing_is_many_and_varied():
 @pytest.mark.parametrize("name", ["three_shapes", "models_compared"])
 def test_objects_keep_their_shape_after_the_default_run(name):
     """At the end of the run, every object is within 10% of its size of a rigid copy of its rest shape."""
-    scene = load_scene(SCENES / f"{name}.toml")
-    model = scene.build(device="cpu")
-    solver = scene.make_solver(model)
-    try:
-        state = model.state()
-        for _ in range(scene.simulation.frames):
-            solver.advance(state, scene.simulation.substeps)
-        x = state.x.numpy().astype(np.float64)
-    finally:
-        solver.close()
-    starts = model.host_object_vertex_start
-    assert x[:, 2].min() >= scene.ground.height - 1e-5
-    for k, obj in enumerate(scene.objects):
+    scene, _, xs = _run_default(name)
+    assert min(x[:, 2].min() for x in xs) >= scene.ground.height - 1e-5
+    for obj, x in zip(scene.objects, xs, strict=True):
         rest = obj.mesh.vertices * obj.scale
         a = rest - rest.mean(axis=0)
-        b = x[starts[k] : starts[k + 1]]
-        b = b - b.mean(axis=0)
+        b = x - x.mean(axis=0)
         # Best rotation onto the current shape (Kabsch), then the worst vertex's distance.
         u, _, vt = np.linalg.svd(b.T @ a)
         u[:, -1] *= np.sign(np.linalg.det(u @ vt))
