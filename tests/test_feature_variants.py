@@ -29,6 +29,8 @@ BOX = make_primitive("box", extents=[0.6, 0.4, 0.3], subdivisions=[3, 2, 2])
 # whether the body reads them or calls the feature's functions.
 FEATURE_CODE = {
     "ground": [r"ground_response_func__locals__ground_\d+\("],
+    "colliders": [r"collider_distance_func__locals__distance_\d+\("],
+    "collisions": [r"wp::array_store\(var_object_lower\b"],
     "pins": [r"wp::address\(var_vertex_pinned\b"],
     "clusters": [r"wp::address\(var_group_members\b", r"wp::address\(var_vertex_goal_sum\b"],
     "plasticity": [r"quad_lift_\d+\(", r"wp::inverse\(", r"wp::address\(var_group_plastic\b"],
@@ -72,6 +74,7 @@ def bare_source():
     solver = _solver(b)
     f = solver.features
     assert not (f.ground or f.pins or f.clusters or f.plasticity or f.quadratic or f.diagnostics)
+    assert not (f.colliders or f.collisions)
     yield kernel_source(solver.kernel)
     solver.close()
 
@@ -80,6 +83,8 @@ def bare_source():
 def full_source():
     b = ModelBuilder()
     b.set_ground()
+    b.add_plane((0.0, 0.0, -1.0), (0.0, 0.3, 1.0))
+    b.set_collisions()
     top = np.flatnonzero(BOX.vertices[:, 2] > 0.149)
     b.add_object(
         BOX.vertices,
@@ -92,12 +97,13 @@ def full_source():
     solver = _solver(b, diagnostics=True)
     f = solver.features
     assert f.ground and f.pins and f.clusters and f.plasticity and f.quadratic and f.diagnostics
+    assert f.colliders and f.collisions
     yield kernel_source(solver.kernel)
     solver.close()
 
 
 def test_feature_free_kernel_has_no_feature_code(bare_source):
-    """No ground response, pins, cluster loop, plastic update, quadratic terms or diagnostics."""
+    """No ground or collider response, contact outputs, pins, cluster loop, plastic update, quadratic terms or diagnostics."""
     found = {f: p for f, p in present(bare_source).items() if p}
     assert not found, f"feature code in the feature-free kernel: {found}"
 
@@ -112,12 +118,16 @@ def test_full_feature_kernel_has_all_feature_code(full_source):
     assert not missing, f"feature code not found in the full-feature kernel: {missing}"
 
 
-@pytest.mark.parametrize("feature", ["ground", "pins", "clusters", "plasticity"])
+@pytest.mark.parametrize("feature", ["ground", "colliders", "collisions", "pins", "clusters", "plasticity"])
 def test_one_feature_brings_only_its_code(feature):
     """A scene with one feature gets that feature's code and no other's."""
     b = ModelBuilder()
     if feature == "ground":
         b.set_ground()
+    if feature == "colliders":
+        b.add_sphere_collider((0.0, 0.0, -2.0), 1.0)
+    if feature == "collisions":
+        b.set_collisions()
     kwargs = {
         "pins": {"pinned": [0]},
         "clusters": {"clusters": Clusters(count=(2, 1, 1))},
