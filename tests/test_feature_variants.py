@@ -103,7 +103,8 @@ def full_source():
 
 
 def test_feature_free_kernel_has_no_feature_code(bare_source):
-    """No ground or collider response, contact outputs, pins, cluster loop, plastic update, quadratic terms or diagnostics."""
+    """No ground or collider response, contact outputs, pins, cluster loop, plastic update,
+    quadratic terms or diagnostics."""
     found = {f: p for f, p in present(bare_source).items() if p}
     assert not found, f"feature code in the feature-free kernel: {found}"
 
