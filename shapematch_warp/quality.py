@@ -38,7 +38,6 @@ PRESET_FPS = 60.0
 #   and 3e4 1/s²; k h² = 5.6 and 1.4): a softer material, not only a coarser one.
 # - preview, 4 substeps: the coarsest without saturation up to k = 5.8e4 1/s²;
 #   three_shapes RMS 0.037 (0.023), 0.021 at contact, 0.0125 s per simulated second.
-#   svd: same error as svd64, and the float32 SVD is cheaper where objects are small.
 # - production, 8 substeps: RMS 0.017 (0.011), 0.011 at contact, 0.025 s/s (16
 #   substeps: 0.011 (0.005) for twice the cost). float32 storage: float64 was 14-29%
 #   faster on these cache-sized scenes but 7-19% slower on 1000 x 642 vertices, where
@@ -47,19 +46,26 @@ PRESET_FPS = 60.0
 #   0.16 s/s. Ground friction keeps the RMS of scenes with sliding contact scattered
 #   around ~0.01 L however fine the step (the contact response does not converge in
 #   h; 0.011 at 16 and 32 substeps, 0.0034 at 64), which no setting here removes.
+# - polar: after the iterative rotation took Newton steps, it was measured again on
+#   three_shapes (90 frames, against a 1024-substep float64 reference): at 8
+#   substeps RMS 0.0149 for svd64 and for 2 and 4 iterations (0.0150 for 1), at 4
+#   substeps 0.0355 for both svd64 and 2 iterations, the same error at the first
+#   contact; and it is about 2x faster than the float64 SVD on small objects
+#   (10 000 x 42 vertices: 116 against 57 M vertex-steps/s, BENCHMARKS.md). So preview
+#   and production use 2 warm-started iterations; reference keeps the exact SVD.
 QUALITY_PRESETS: dict[str, dict[str, Any]] = {
     "preview": {
         "substeps": 4,
         "precision": "float32",
-        "polar": "svd",
-        "polar_iterations": 4,
+        "polar": "iterative",
+        "polar_iterations": 2,
         "accumulate64": True,
     },
     "production": {
         "substeps": 8,
         "precision": "float32",
-        "polar": "svd64",
-        "polar_iterations": 4,
+        "polar": "iterative",
+        "polar_iterations": 2,
         "accumulate64": True,
     },
     "reference": {
