@@ -31,7 +31,7 @@ import functools
 
 import warp as wp
 
-from .contact import collider_distance_func, collider_struct, contact_response_func, ground_response_func
+from .contact import collider_struct, ground_response_func, static_contacts_func
 from .sdf import sdf_funcs
 from .types import types_for
 
@@ -216,10 +216,9 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
     st = types_for(storage)
     t = types_for(compute)
     scalar = compute
-    vec3, mat33 = t.vec3, t.mat33
+    vec3 = t.vec3
     ground_response = ground_response_func(scalar)
-    respond = contact_response_func(scalar)
-    collider_distance = collider_distance_func(scalar)
+    static_contacts = static_contacts_func(scalar, storage)
     Colliders = collider_struct(storage)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -267,15 +266,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
                     xn, vn, ground_height, ground_restitution, ground_friction, bounce_speed, h
                 )
             if wp.static(colliders):
-                for c in range(static_colliders.kind.shape[0]):
-                    phi, nrm = collider_distance(
-                        static_colliders.kind[c], vec3(static_colliders.position[c]),
-                        mat33(static_colliders.rotation[c]), vec3(static_colliders.size[c]),
-                        static_colliders.mesh[c], xn,
-                    )  # fmt: skip
-                    if phi < scalar(0.0):
-                        mat = vec3(static_colliders.material[c])
-                        xn, vn = respond(xn, vn, nrm, phi, mat[0], mat[1], bounce_speed, h)
+                xn, vn = static_contacts(xn, vn, static_colliders, bounce_speed, h)
             x[i] = st.vec3(xn)
             v[i] = st.vec3(vn)
 

@@ -200,3 +200,38 @@ def collider_distance_func(scalar):
         return phi, n
 
     return distance
+
+
+@functools.cache
+def static_contacts_func(scalar, storage):
+    """Returns ``static_contacts(x, v, colliders, bounce_speed, h) -> (x, v)``: every static collider in turn.
+
+    ``colliders`` is the :func:`collider_struct` of ``storage`` precision; the
+    arithmetic is in ``scalar`` precision. A collider is skipped where the
+    point is outside its world box.
+    """
+    t = types_for(scalar)
+    vec3, mat33 = t.vec3, t.mat33
+    Colliders = collider_struct(storage)
+    distance = collider_distance_func(scalar)
+    respond = contact_response_func(scalar)
+
+    @wp.func
+    def static_contacts(x: vec3, v: vec3, colliders: Colliders, bounce_speed: scalar, h: scalar):
+        xo = x
+        vo = v
+        for c in range(colliders.kind.shape[0]):
+            lo = vec3(colliders.lower[c])
+            hi = vec3(colliders.upper[c])
+            if xo[0] >= lo[0] and xo[1] >= lo[1] and xo[2] >= lo[2]:
+                if xo[0] <= hi[0] and xo[1] <= hi[1] and xo[2] <= hi[2]:
+                    phi, n = distance(
+                        colliders.kind[c], vec3(colliders.position[c]), mat33(colliders.rotation[c]),
+                        vec3(colliders.size[c]), colliders.mesh[c], xo,
+                    )  # fmt: skip
+                    if phi < scalar(0.0):
+                        mat = vec3(colliders.material[c])
+                        xo, vo = respond(xo, vo, n, phi, mat[0], mat[1], bounce_speed, h)
+        return xo, vo
+
+    return static_contacts

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from .contact import collider_distance_func, collider_struct, contact_response_func, ground_response_func
+from .contact import collider_struct, ground_response_func, static_contacts_func
 from .polar import polar_rotation_func
 from .types import MODEL_LINEAR, MODEL_QUADRATIC, types_for
 
@@ -173,8 +173,7 @@ def step_kernel(scalar, features: StepFeatures):
     vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
     ground = ground_response_func(scalar)
-    respond = contact_response_func(scalar)
-    collider_distance = collider_distance_func(scalar)
+    static_contacts = static_contacts_func(scalar, storage)
     squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
 
     Colliders = collider_struct(storage)
@@ -375,18 +374,7 @@ def step_kernel(scalar, features: StepFeatures):
         if wp.static(f.ground):
             xn, vi = ground(xn, vi, ground_height, ground_restitution, ground_friction, bounce_speed, h)
         if wp.static(f.colliders):
-            for c in range(colliders.kind.shape[0]):
-                lo = vec3(colliders.lower[c])
-                hi = vec3(colliders.upper[c])
-                if xn[0] >= lo[0] and xn[1] >= lo[1] and xn[2] >= lo[2]:
-                    if xn[0] <= hi[0] and xn[1] <= hi[1] and xn[2] <= hi[2]:
-                        phi, n = collider_distance(
-                            colliders.kind[c], vec3(colliders.position[c]), mat33(colliders.rotation[c]),
-                            vec3(colliders.size[c]), colliders.mesh[c], xn,
-                        )  # fmt: skip
-                        if phi < scalar(0.0):
-                            mat = vec3(colliders.material[c])
-                            xn, vi = respond(xn, vi, n, phi, mat[0], mat[1], bounce_speed, h)
+            xn, vi = static_contacts(xn, vi, colliders, bounce_speed, h)
         x[i] = st.vec3(xn)
         v[i] = st.vec3(vi)
         return xn
