@@ -2,9 +2,12 @@
 
 Three methods, one speed/accuracy knob (see ``tools/tradeoff.py``):
 
-- ``"svd"``: ``wp.svd3`` in the run's precision, R = U Vᵀ. In float32 its
-  polar factor is off by up to ~1e-3 on near-rotations and much more on
-  badly conditioned inputs (measured against NumPy's float64 SVD).
+- ``"svd"``: ``wp.svd3`` in the precision of the kernel's arithmetic, R = U Vᵀ.
+  That is float64 for float32 storage with float64 arithmetic (the solver's
+  default ``accumulate64``), so there it equals ``"svd64"``; only pure
+  float32 kernels run a float32 SVD, whose polar factor is off by up to ~1e-3
+  on near-rotations and much more on badly conditioned inputs (measured
+  against NumPy's float64 SVD).
 - ``"svd64"``: the same SVD promoted to float64 inside the kernel, rounded
   back; exact to the run's precision at ~3x the cost of ``"svd"``.
 - ``"iterative"``: a fixed number of quaternion updates warm-started from
