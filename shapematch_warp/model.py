@@ -178,7 +178,6 @@ class Model:
     grid_offset: wp.array | None = None
     grid_distance: wp.array | None = None
     grid_nearest: wp.array | None = None
-    extras: dict = field(default_factory=dict)
 
     @property
     def has_linear(self) -> bool:
