@@ -9,7 +9,9 @@ one group; clusters are overlapping groups, §4.4):
    from a reference vertex r: the centroid c and A_pq (and the quadratic
    Ã_pq) come out of that single pass;
 2. per group, the polar rotation R of A_pq and the goal map T (rigid: R;
-   linear: β A + (1-β) R; quadratic: β Ã + (1-β) [R 0 0]), and the
+   linear: β A* + (1-β) R, A* the volume-preserving fit nearest A_pq A_qq⁻¹
+   (``kernels/volume.py``); quadratic: β Ã + (1-β) [R 0 0], its linear
+   block constrained the same way), and the
    plastic update of the group's rest shape (§4.5) where a scene uses it;
 3. per vertex: the goal g (T q + c, or the mean over the vertex's groups),
    ``v <- keep v + alpha (g - x)/h + h gravity``, ``x <- x + h v``, then
@@ -38,17 +40,12 @@ import warp as wp
 
 from .contact import collider_struct, ground_response_func, static_contacts_func
 from .polar import polar_rotation_func
-from .types import MODEL_LINEAR, MODEL_QUADRATIC, types_for
+from .types import MODEL_LINEAR, MODEL_QUADRATIC, MODEL_RIGID, types_for
+from .volume import nearest_volume_preserving_func
 
-# Below this determinant A = A_pq A_qq⁻¹ is too close to singular (or
-# inverted) to be volume normalised by cbrt(det A): the goal falls back to
-# the rotation. 1e-2 bounds the normalisation's stretch at 1/cbrt(1e-2) ≈ 4.6.
-DET_EPS = 1.0e-2
-# Largest stretch of the volume-normalised fit, as an RMS singular value: the
-# normalisation A / cbrt(det A) blows a crushed fit (det A just above
-# DET_EPS) up by up to 4.6x, and without a limit that overshoot feeds
-# energy into the linear modes until the object oscillates without end.
-STRETCH_MAX = 2.0
+# A plastic rest-shape update whose determinant falls below this is dropped
+# (the update S_p <- (I + h c (S - I)) S_p is then close to singular).
+PLASTIC_DET_MIN = 1.0e-2
 
 
 @dataclass(frozen=True)
@@ -174,6 +171,7 @@ def step_kernel(scalar, features: StepFeatures):
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
     ground = ground_response_func(scalar)
     static_contacts = static_contacts_func(scalar, storage)
+    nearest_volume_preserving = nearest_volume_preserving_func(scalar)
     squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
 
     Colliders = collider_struct(storage)
@@ -219,20 +217,6 @@ def step_kernel(scalar, features: StepFeatures):
         return gq
 
     @wp.func
-    def volume_normalised(A: mat33, R: mat33):
-        # A / cbrt(det A), stretch-limited; R where A is (nearly) singular or
-        # inverted. Returns (A', True) or (R, False).
-        det = wp.determinant(A)
-        if det <= scalar(DET_EPS):
-            return R, False
-        An = A * (scalar(1.0) / wp.cbrt(det))
-        n2 = wp.ddot(An, An)
-        lim = scalar(3.0 * STRETCH_MAX * STRETCH_MAX)
-        if n2 > lim:
-            An = An * wp.sqrt(lim / n2)
-        return An, True
-
-    @wp.func
     def match_group(
         g: int,
         model: int,
@@ -248,6 +232,7 @@ def step_kernel(scalar, features: StepFeatures):
         apq_x: mat33,
         Sp: mat33,
         group_aqq_inv: wp.array(dtype=st.mat33),
+        group_aqq_inv_sqrt: wp.array(dtype=st.mat33),
         group_aqq_inv_quad: wp.array(dtype=st.mat99),
         group_quad_mean: wp.array(dtype=st.vec9),
         group_rotation: wp.array(dtype=st.quat),
@@ -280,37 +265,42 @@ def step_kernel(scalar, features: StepFeatures):
         R, q_rot = polar(apq, quat(group_rotation[g]))
         group_rotation[g] = st.quat(q_rot)
 
-        # The plastic rest shape S_p q has A_qq = S_p A_qq0 S_pᵀ.
-        aqq_inv = mat33(group_aqq_inv[g])
+        # The plastic rest shape S_p q has A_qq = S_p A_qq0 S_pᵀ, so
+        # A_qq⁻¹ = S_p⁻ᵀ A_qq0⁻¹ S_p⁻¹ and A_qq^(-1/2) -> A_qq0^(-1/2) S_p⁻¹.
+        aqq_inv = mat33(scalar(0.0))
         Sp_inv = mat33(scalar(0.0))
         if wp.static(f.plasticity):
             Sp_inv = wp.inverse(Sp)
-            aqq_inv = wp.transpose(Sp_inv) * aqq_inv * Sp_inv
+            aqq_inv = wp.transpose(Sp_inv) * mat33(group_aqq_inv[g]) * Sp_inv
 
         TL = R
         TS = mat33(scalar(0.0))
         TX = mat33(scalar(0.0))
-        if wp.static(f.linear):
-            if model == MODEL_LINEAR:
-                A, ok = volume_normalised(apq * aqq_inv, R)
-                TL = beta * A + (scalar(1.0) - beta) * R
-        if wp.static(f.quadratic):
-            if is_quad:
-                aqq_inv_quad = mat99(group_aqq_inv_quad[g])
+        if wp.static(f.linear or f.quadratic):
+            if model != MODEL_RIGID:
+                G = mat33(group_aqq_inv_sqrt[g])
                 if wp.static(f.plasticity):
-                    K_inv = quad_lift(Sp_inv)
-                    aqq_inv_quad = wp.transpose(K_inv) * aqq_inv_quad * K_inv
-                A_quad = apq_quad * aqq_inv_quad
-                L = block39(A_quad, 0)
-                AS = block39(A_quad, 1)
-                AX = block39(A_quad, 2)
-                L, ok = volume_normalised(L, R)
-                if not ok:
-                    AS = mat33(scalar(0.0))
-                    AX = mat33(scalar(0.0))
-                TL = beta * L + (scalar(1.0) - beta) * R
-                TS = beta * AS
-                TX = beta * AX
+                    G = G * Sp_inv
+                # The volume-preserving fit nearest the least-squares one A0
+                # (kernels/volume.py); R where the rest shape has no volume.
+                A, A0, ok = nearest_volume_preserving(apq, G, R)
+                if wp.static(f.linear):
+                    if model == MODEL_LINEAR:
+                        TL = beta * A + (scalar(1.0) - beta) * R
+                if wp.static(f.quadratic):
+                    if is_quad and ok:
+                        aqq_inv_quad = mat99(group_aqq_inv_quad[g])
+                        if wp.static(f.plasticity):
+                            K_inv = quad_lift(Sp_inv)
+                            aqq_inv_quad = wp.transpose(K_inv) * aqq_inv_quad * K_inv
+                        A_quad = apq_quad * aqq_inv_quad
+                        # In the builder's coordinates, where the quadratic
+                        # terms are orthogonal to the linear ones, the linear
+                        # block's pure part is A0 = A_pq A_qq⁻¹: constrain it
+                        # to det 1 and carry the change over to the block.
+                        TL = beta * (block39(A_quad, 0) + (A - A0)) + (scalar(1.0) - beta) * R
+                        TS = beta * block39(A_quad, 1)
+                        TX = beta * block39(A_quad, 2)
 
         if wp.static(f.plasticity):
             # Müller 2005 §4.5 with A = R S of the (unnormalised) linear fit;
@@ -328,7 +318,7 @@ def step_kernel(scalar, features: StepFeatures):
                     if dev > max_:
                         Sp_new = I + (max_ / dev) * (Sp_new - I)
                     det_p = wp.determinant(Sp_new)
-                    if det_p > scalar(DET_EPS):
+                    if det_p > scalar(PLASTIC_DET_MIN):
                         group_plastic[g] = st.mat33(Sp_new * (scalar(1.0) / wp.cbrt(det_p)))
 
         if wp.static(f.diagnostics):
@@ -391,6 +381,7 @@ def step_kernel(scalar, features: StepFeatures):
         group_members: wp.array(dtype=wp.int32),
         group_rest_center: wp.array(dtype=st.vec3),
         group_aqq_inv: wp.array(dtype=st.mat33),
+        group_aqq_inv_sqrt: wp.array(dtype=st.mat33),
         group_aqq_inv_quad: wp.array(dtype=st.mat99),
         group_quad_inv_size: wp.array(dtype=st.scalar),
         group_quad_mean: wp.array(dtype=st.vec9),
@@ -493,8 +484,8 @@ def step_kernel(scalar, features: StepFeatures):
                 )
             shift, t0, R, TL, TS, TX = match_group(
                 g, model, is_quad, beta, h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
-                group_aqq_inv, group_aqq_inv_quad, group_quad_mean, group_rotation, group_plastic,
-                diag_apq, diag_rotation, diag_transform,
+                group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_rotation,
+                group_plastic, diag_apq, diag_rotation, diag_transform,
             )  # fmt: skip
             c = r + shift
             if wp.static(f.diagnostics):
@@ -556,8 +547,8 @@ def step_kernel(scalar, features: StepFeatures):
                         )
                     shift, t0, R, TL, TS, TX = match_group(
                         g, model, is_quad, beta, h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
-                        group_aqq_inv, group_aqq_inv_quad, group_quad_mean, group_rotation, group_plastic,
-                        diag_apq, diag_rotation, diag_transform,
+                        group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean,
+                        group_rotation, group_plastic, diag_apq, diag_rotation, diag_transform,
                     )  # fmt: skip
                     if g == g0:
                         # A clustered object's contact frame: its first group's rotation.

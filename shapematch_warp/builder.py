@@ -142,6 +142,7 @@ class _Group:
     center: np.ndarray  # rest centre of mass relative to the object's [m], [3]
     mass: float  # mass fraction of the object, (0, 1] (more than 1 in total with overlaps)
     aqq_inv: np.ndarray  # (Σ w q qᵀ)⁻¹ [1/m²], [3, 3]
+    aqq_inv_sqrt: np.ndarray  # (Σ w q qᵀ)^(-1/2) [1/m], zero without volume, [3, 3]
     aqq_inv_quad: np.ndarray  # (Σ w q~ q~ᵀ)⁻¹, [9, 9]
     quad_mean: np.ndarray  # mass-weighted mean of q~ over the group, [9]
     size: float  # RMS radius sqrt(tr Σ w q qᵀ / Σ w) [m]; q~ uses q²/size
@@ -183,6 +184,18 @@ def _pinv_sym(a: np.ndarray, floor: float | None = None) -> np.ndarray:
     floor = PINV_RTOL * top if floor is None else max(floor, PINV_RTOL * top)
     inv = np.where(lam > floor, 1.0 / np.where(lam > floor, lam, 1.0), 0.0)
     return (vec * inv) @ vec.T
+
+
+def _inv_sqrt_sym(a: np.ndarray) -> np.ndarray:
+    """a^(-1/2) of a symmetric positive definite matrix; zero if an eigenvalue is under PINV_RTOL of the top.
+
+    Zero marks a rest shape without volume (planar, collinear, a point) for
+    the volume-preserving fit, which then uses the rotation.
+    """
+    lam, vec = np.linalg.eigh(a)
+    if not lam[-1] > 0 or lam[0] <= PINV_RTOL * lam[-1]:
+        return np.zeros_like(a)
+    return (vec / np.sqrt(lam)) @ vec.T
 
 
 def _volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -270,6 +283,7 @@ def _group(rest: np.ndarray, w: np.ndarray, members: np.ndarray | None) -> _Grou
         center=center,
         mass=mass,
         aqq_inv=_pinv_sym(aqq),
+        aqq_inv_sqrt=_inv_sqrt_sym(aqq),
         aqq_inv_quad=_quad_inverse(qt - quad_mean, w),
         quad_mean=quad_mean,
         size=size,
@@ -898,6 +912,9 @@ class ModelBuilder:
             group_rest_center=arr(np.stack([g.center for g, _ in groups]), t.vec3),
             group_mass=arr(gmass, scalar),
             group_aqq_inv=arr(np.stack([g.aqq_inv for g, _ in groups]) / gobj[:, None, None], t.mat33),
+            group_aqq_inv_sqrt=arr(
+                np.stack([g.aqq_inv_sqrt for g, _ in groups]) / np.sqrt(gobj)[:, None, None], t.mat33
+            ),
             group_aqq_inv_quad=arr(
                 np.stack([g.aqq_inv_quad for g, _ in groups]) / gobj[:, None, None]
                 if has_quad

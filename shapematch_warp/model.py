@@ -97,6 +97,8 @@ class Model:
         group_rest_center: rest centre of mass of the group relative to its object's [m], shape [G], vec3.
         group_mass: group mass [kg] (a vertex counts fully in each of its groups), shape [G].
         group_aqq_inv: (Σ m q qᵀ)⁻¹ [1/(kg m²)] over the group, pseudo-inverse, shape [G], mat33.
+        group_aqq_inv_sqrt: (Σ m q qᵀ)^(-1/2) [1/(kg^½ m)], symmetric, for the volume-preserving fit;
+            zero where the rest shape has no volume (planar, collinear, a point), shape [G], mat33.
         group_aqq_inv_quad: (Σ m (q~ - q~̄)(q~ - q~̄)ᵀ)⁻¹, the centred quadratic moment, pseudo-inverse,
             shape [G], 9x9 (size 1 without quadratic objects).
         group_quad_inv_size: 1/L [1/m], L the group's RMS rest radius; the quadratic coordinates
@@ -147,6 +149,7 @@ class Model:
     group_rest_center: wp.array
     group_mass: wp.array
     group_aqq_inv: wp.array
+    group_aqq_inv_sqrt: wp.array
     group_aqq_inv_quad: wp.array
     group_quad_inv_size: wp.array
     group_quad_mean: wp.array

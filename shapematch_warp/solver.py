@@ -232,7 +232,8 @@ class Solver:
                 inputs = [
                     m.object_vertex_start, m.object_group_start, m.object_model, m.object_beta,
                     m.object_plastic, m.group_member_start, m.group_members, m.group_rest_center,
-                    m.group_aqq_inv, m.group_aqq_inv_quad, m.group_quad_inv_size, m.group_quad_mean,
+                    m.group_aqq_inv, m.group_aqq_inv_sqrt, m.group_aqq_inv_quad, m.group_quad_inv_size,
+                    m.group_quad_mean,
                     m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count,
                     types_for(s).vec3(*m.gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
                     m.colliders,

@@ -13,13 +13,14 @@ the rest centre of mass):
 
 - c = Σ m x / M; A_pq = Σ m (x - c) qᵀ (quadratic: Ã_pq = Σ m (x - c) q~ᵀ);
 - R = rotation of the polar decomposition of A_pq (det R = +1);
-- rigid: T = R; linear: A = A_pq A_qq⁺, A /= cbrt(det A) if det A > DET_EPS
-  else A = R (then ‖A‖_F capped at sqrt(3) STRETCH_MAX), T = β A + (1 - β) R;
+- rigid: T = R; linear: A0 = A_pq A_qq⁻¹ and A* the map with det A* = 1
+  nearest A0 in the rest-shape metric, argmin tr((A - A0) A_qq (A - A0)ᵀ)
+  (A* = R for a rest shape without volume), T = β A* + (1 - β) R;
   quadratic: Ã the weighted least-squares
   fit x - c ≈ Ã (q~ - q̄~) at the current positions, with the linear terms
   fitted first (the quadratic coordinates made orthogonal to the linear ones,
   so that a rest shape on a quadric fits as [I 0 0]), its linear block
-  normalised the same way, else Ã = [R 0 0], T = β Ã + (1 - β) [R 0 0];
+  moved by A* - A0 (else Ã = [R 0 0]), T = β Ã + (1 - β) [R 0 0];
 - g = T q + c (or T (q~ - q̄~) + c, q̄~ the mass-weighted mean);
 - v <- keep v + alpha (g - x) / h + h gravity, x <- x + h v;
 - ground plane and pinned vertices (see :func:`step`).
@@ -34,13 +35,6 @@ from typing import Any
 import numpy as np
 
 RIGID, LINEAR, QUADRATIC = "rigid", "linear", "quadratic"
-
-# Volume normalisation threshold of the linear (and quadratic) fit, from the
-# project's specification of the scheme.
-DET_EPS = 1.0e-2
-# Strain limit of the volume-normalised fit: if its Frobenius norm exceeds
-# sqrt(3) STRETCH_MAX it is scaled down to that norm.
-STRETCH_MAX = 2.0
 
 # Relative eigenvalue cut-off of the rest-moment pseudo-inverses: a planar
 # rest shape has A_qq of rank 2, the 8 corners of a box Ã_qq of rank 7; the
@@ -195,7 +189,7 @@ class RefObject:
         m: vertex masses [kg], [n].
         com: rest centre of mass in mesh coordinates (scaled) [m].
         size: RMS rest radius L = sqrt(Σ m |q|² / M) [m].
-        aqq_inv: (Σ m q qᵀ)⁺, [3, 3].
+        aqq: Σ m q qᵀ [kg m²], [3, 3]; aqq_inv its pseudo-inverse.
         beta, stiffness, alpha, damping: material parameters (stiffness or alpha is None).
         pinned: boolean mask of pinned vertices, [n].
         x0, v0: initial positions [m] and velocities [m/s], [n, 3].
@@ -206,6 +200,7 @@ class RefObject:
     m: np.ndarray
     com: np.ndarray
     size: float
+    aqq: np.ndarray
     aqq_inv: np.ndarray
     beta: float
     stiffness: float | None
@@ -292,6 +287,7 @@ def ref_object(spec: ObjectSpec) -> RefObject:
         m=m,
         com=com,
         size=size,
+        aqq=np.einsum("i,ij,ik->jk", m, q, q),
         aqq_inv=_pinv(np.einsum("i,ij,ik->jk", m, q, q)),
         beta=float(mat.beta),
         stiffness=None if mat.stiffness is None else float(mat.stiffness),
@@ -352,17 +348,17 @@ def goal_map(obj: RefObject, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
         transform[:, :3] = rot
     elif obj.model == LINEAR:
         apq[:, :3] = apq3
-        a = apq3 @ obj.aqq_inv
-        det = np.linalg.det(a)
-        a = _limit_stretch(a / np.cbrt(det)) if det > DET_EPS else rot
+        a = nearest_volume_preserving(apq3 @ obj.aqq_inv, obj.aqq)
+        a = rot if a is None else a
         transform[:, :3] = obj.beta * a + (1.0 - obj.beta) * rot
     elif obj.model == QUADRATIC:
         qt = quad_coords(q, obj.size)
         apq = np.einsum("i,ij,ik->jk", m, d, qt)
         a = quadratic_fit(d, qt - m @ qt / m.sum(), m)
-        det = np.linalg.det(a[:, :3])
-        if det > DET_EPS:
-            a[:, :3] = _limit_stretch(a[:, :3] / np.cbrt(det))
+        a0 = apq3 @ obj.aqq_inv
+        a_star = nearest_volume_preserving(a0, obj.aqq)
+        if a_star is not None:
+            a[:, :3] += a_star - a0
         else:
             a = np.zeros((3, 9))
             a[:, :3] = rot
@@ -374,10 +370,46 @@ def goal_map(obj: RefObject, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     return c, apq, rot, transform
 
 
-def _limit_stretch(a: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(a)
-    cap = math.sqrt(3.0) * STRETCH_MAX
-    return a * (cap / norm) if norm > cap else a
+def nearest_volume_preserving(a0: np.ndarray, aqq: np.ndarray) -> np.ndarray | None:
+    """argmin over det A = 1 of tr((A - a0) aqq (A - a0)ᵀ); None if aqq has no volume (rank < 3).
+
+    With F = aqq^½ and B = A F it is the Frobenius-nearest B to B0 = a0 F with
+    det B = det F: B = U diag(s') Vᵀ for the SVD of B0 (signs chosen so that
+    det(U Vᵀ) = +1), where every stationary point has s'ᵢ (s'ᵢ - sᵢ) = mu. They
+    are found by scanning t = s'₃ (the smallest) over a fine logarithmic grid
+    for sign changes of log det - 0, each refined by bisection; the one
+    nearest B0 is returned.
+    """
+    lam, vec = np.linalg.eigh(aqq)
+    if not lam[-1] > 0 or lam[0] <= PINV_RCOND * lam[-1]:
+        return None
+    f = (vec * np.sqrt(lam)) @ vec.T
+    # Scaled so that the target determinant is 1.
+    k = np.cbrt(np.linalg.det(f))
+    u, s, vt = np.linalg.svd(a0 @ f / k)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        u[:, -1], s[-1] = -u[:, -1], -s[-1]
+
+    def values(t):
+        mu = t * (t - s[2])
+        return np.array([0.5 * (s[0] + np.sqrt(max(s[0] ** 2 + 4 * mu, 0.0))),
+                         0.5 * (s[1] + np.sqrt(max(s[1] ** 2 + 4 * mu, 0.0))), t])  # fmt: skip
+
+    def g(t):
+        return np.log(values(t)).sum()
+
+    grid = np.geomspace(1e-12, 1e6 * max(1.0, abs(s).max()), 4001)
+    gs = np.array([g(t) for t in grid])
+    best = None
+    for i in np.flatnonzero(np.sign(gs[:-1]) != np.sign(gs[1:])):
+        lo, hi = grid[i], grid[i + 1]
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if (g(mid) > 0) == (gs[i] > 0) else (lo, mid)
+        sp = values(0.5 * (lo + hi))
+        if best is None or np.sum((sp - s) ** 2) < np.sum((best - s) ** 2):
+            best = sp
+    return (u * best) @ vt @ np.linalg.inv(f) * k
 
 
 def quadratic_fit(d: np.ndarray, qc: np.ndarray, m: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ import itertools
 
 import numpy as np
 import pytest
+import reference as ref
 import warp as wp
 
 from shapematch_warp import Material, ModelBuilder, Solver
@@ -119,8 +120,8 @@ def _reference_group_goals(x, rest, mass, members, model_name, beta):
         r = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
         t = r
         if model_name == "linear":
-            a = apq @ np.linalg.inv((q * m[:, None]).T @ q)
-            a /= np.cbrt(np.linalg.det(a))
+            aqq = (q * m[:, None]).T @ q
+            a = ref.nearest_volume_preserving(apq @ np.linalg.inv(aqq), aqq)
             t = beta * a + (1 - beta) * r
         goal_sum[g] += q @ t.T + c
         count[g] += 1

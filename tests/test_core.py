@@ -5,7 +5,8 @@ three models, eight meshes (the package's primitives and a trimesh capsule),
 sizes from 4 cm to 1.6 m across, masses from 1 g to 24 kg (mass, density and
 relative vertex weights), poses with rotations, an object 48 m from the
 origin, a per-axis scale, raw alpha, stiffness (one with k h² > 1), damping,
-a squashed linear object (det A < DET_EPS: the goal falls back to R), a
+a squashed linear object (det A = 1.8e-3: the volume-preserving fit far
+from the least-squares one), a
 mirrored one (det A_pq < 0), quadratic bending, pinned vertices and ground
 contacts that bounce, that do not (slower than the bounce speed), whose
 friction stops the tangential motion or not. Positions are deformed
@@ -27,7 +28,6 @@ import reference as ref
 import trimesh
 
 from shapematch_warp import Ground, Material
-from shapematch_warp.kernels import shape_match
 from shapematch_warp.meshes import make_primitive
 
 EPS32 = float(np.finfo(np.float32).eps)  # 1.19e-7
@@ -129,6 +129,8 @@ ICO1 = make_primitive("icosphere", radius=0.25, subdivisions=1)
 UV_WEIGHTS = np.random.default_rng(1).uniform(0.5, 2.0, UV_SPHERE.n_vertices)
 
 SQUASHED, MIRRORED = 4, 5  # objects of the batch below
+# The squashed object's fit has det A below this: far from volume-preserving.
+CRUSHED_DET = 5.0e-3
 BENT = (2, 3, 7)
 
 
@@ -214,7 +216,7 @@ def deformed_state(r: ref.RefModel, amplitude: float, rng: np.random.Generator, 
     """Initial state with each object's offsets mapped by I + U(-a, a), bent and jittered.
 
     With ``extreme``, object SQUASHED is flattened to 0.2 % (det A = 1.8e-3 <
-    DET_EPS) and object MIRRORED reflected (det A_pq < 0). Velocities get
+    CRUSHED_DET) and object MIRRORED reflected (det A_pq < 0). Velocities get
     N(0, 0.3 m/s) noise.
     """
     x0, v0 = r.initial_state()
@@ -292,10 +294,6 @@ def step_case(request, make_module_scene) -> StepCase:
     return StepCase(scene, precision, polar, diag, ref.step(scene.ref, xs, vs, DT), xs, vs, state)
 
 
-def test_det_eps_is_the_specified_one():
-    assert shape_match.DET_EPS == ref.DET_EPS
-
-
 def test_batch_covers_every_branch():
     """The reference step of the batch hits every branch the tests rely on."""
     r = ref.ref_model(mixed_batch(), ground=(GROUND.height, GROUND.restitution, GROUND.friction))
@@ -317,8 +315,8 @@ def test_batch_covers_every_branch():
     assert (hits & ~stopped).sum() >= 1, "friction always stops"
     assert np.any(free & (pre.x[:, 2] < GROUND.height) & (vz >= 0)), "no vertex below moving out"
     dets = [np.linalg.det(res.apq[k][:, :3] @ o.aqq_inv) for k, o in enumerate(r.objects)]
-    assert 0 < dets[SQUASHED] < ref.DET_EPS / 2 and dets[MIRRORED] < 0
-    assert all(d > 2 * ref.DET_EPS for k, d in enumerate(dets) if k not in (SQUASHED, MIRRORED))
+    assert 0 < dets[SQUASHED] < CRUSHED_DET and dets[MIRRORED] < 0
+    assert all(d > 0.5 for k, d in enumerate(dets) if k not in (SQUASHED, MIRRORED))
     assert {o.model for o in r.objects} == {ref.RIGID, ref.LINEAR, ref.QUADRATIC}
     assert sum(o.pinned.sum() for o in r.objects) == 6
     # Quadratic objects are really bent: their quadratic goal block is not negligible.

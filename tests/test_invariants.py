@@ -142,15 +142,20 @@ def test_rigid_motion_goals_equal_positions(make_scene, precision, polar):
 
 @pytest.mark.parametrize("precision", PRECISIONS)
 def test_uniform_scale_is_normalised_away(make_scene, precision):
-    """A rotated rest shape scaled by s has A = s R: A / cbrt(det A) = R, so the goals are R q + c.
+    """An isotropic rest shape (A_qq ∝ I) scaled by s has A0 = s R; its nearest det-1 fit is R.
 
-    This isolates the volume normalisation (the cube root) of the linear and
-    quadratic fits: any β gives T = R, for scales that grow and shrink volume.
+    This isolates the volume constraint of the linear and quadratic fits:
+    any β gives T = R, for scales that grow and shrink volume. (For an
+    anisotropic shape the fit nearest s R in the rest metric is not R, and
+    beyond s ≈ 1.9 squashing one axis is nearer than shrinking all three:
+    tests/test_volume.py checks those against the reference.)
     """
     rng = np.random.default_rng(12)
     cases = []
     for model, beta in (("linear", 1.0), ("linear", 0.4), ("quadratic", 1.0), ("quadratic", 0.6)):
-        for mesh, s in ((ICO, 2.0), (BOX, 0.6)):
+        # An icosphere's vertex masses keep its symmetry, so A_qq ∝ I (a
+        # triangulated cube's diagonals break the cube's symmetry).
+        for mesh, s in ((ICO, 1.6), (ICO1, 0.6)):
             spec = ref.ObjectSpec(mesh.vertices, mesh.faces, Material(model, beta=beta))
             spec.position, spec.rotation = rng.uniform(-3, 3, 3), random_rotation(rng)
             cases.append((spec, s))

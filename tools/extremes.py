@@ -235,24 +235,17 @@ def _far(gravity, ground):
     return Setup(far, 1.0 / 480, 960, far_reference=near)
 
 
-# Linear model, volume normalisation A / cbrt(det A): beta above ~0.6 is not
-# conservative (see docs/extremes.md for the measured figures).
 # Known engine limitations, with the figures measured on these cases (Warp
-# 1.19, CPU). The first is one cause behind most: the volume-normalised fit
-# A / cbrt(det A) (linear model, and the linear block of the quadratic one) is
-# not the minimiser of the residual it replaces, so the goal forces are not
-# the gradient of any potential; with the switch to the rotation below
-# det A = DET_EPS and the stretch limit, crushing or inverting deformations
-# feed energy in. docs/extremes.md describes a fix verified on every one of
-# these cases.
-_NORMALISATION = "volume normalisation A / cbrt(det A) is not conservative"
+# 1.19, CPU). (The volume normalisation A / cbrt(det A), which fed energy into
+# eight of these cases, was replaced by the nearest volume-preserving fit,
+# kernels/volume.py: those cases pass now.)
 _FLOAT32_FAR = (
     "float32 storage 10 km out rounds positions to 2.4e-4 m each substep; undamped elastic modes "
     "random-walk on that noise"
 )
 
 
-def _known(figure: str, cause: str = _NORMALISATION) -> str:
+def _known(figure: str, cause: str) -> str:
     return f"{cause}: {figure}"
 
 
@@ -294,7 +287,6 @@ CASES: list[Case] = [
             1.0 / 480,
             1440,
         ),
-        known_issue=_known("energy x1.8e7 of its scale, the sphere explodes after the first bounce"),
     ),
     Case(
         "beta_1_linear",
@@ -302,7 +294,6 @@ CASES: list[Case] = [
         lambda: Setup(
             _drop(ICO2.vertices, ICO2.faces, [Material("linear", stiffness=1e4, beta=1.0)]), 1.0 / 480, 1440
         ),
-        known_issue=_known("energy grows to 207 x its scale after the first bounce"),
     ),
     Case(
         "linear_beta_0.8_impact",
@@ -319,7 +310,6 @@ CASES: list[Case] = [
             1.0 / 480,
             1440,
         ),
-        known_issue=_known("energy grows to 22 x its scale after the impact"),
     ),
     *[
         Case(
@@ -338,7 +328,6 @@ CASES: list[Case] = [
         "drop_100m",
         "dropped from 100 m (45 m/s at impact), 3 models",
         lambda: Setup(_drop(ICO1.vertices, ICO1.faces, _mats(stiffness=1e4), height=100.0), 1.0 / 480, 2880),
-        known_issue=_known("after the 45 m/s impact: linear 1.6 x, quadratic 1.8 x its scale (beta 0.5)"),
     ),
     Case(
         "thrown_1000m/s",
@@ -457,7 +446,6 @@ CASES: list[Case] = [
             1.0 / 480,
             960,
         ),
-        known_issue=_known("beta 1: energy grows to 277 x its scale"),
     ),
     Case(
         "mirrored",
@@ -475,7 +463,6 @@ CASES: list[Case] = [
             1440,
             initial=_mirrored,
         ),
-        known_issue=_known("linear and quadratic gain 0.61 of their scale in 3 s (1.5 in 10 s)"),
     ),
     Case(
         "crushed_by_pin",
@@ -567,13 +554,11 @@ CASES: list[Case] = [
             1.0 / 480,
             1440,
         ),
-        known_issue=_known("per-cluster fits: linear 18 x, quadratic 29 x its scale (beta 0.5)"),
     ),
     Case(
         "plasticity",
         "plastic flow (yield 0.05, creep 10/s), clustered and whole, thrown down at 10 m/s",
         lambda: Setup(_plastic_builder(), 1.0 / 480, 1440),
-        known_issue=_known("the clustered plastic linear box gains 6.6 x its scale"),
     ),
 ]
 

@@ -1,0 +1,217 @@
+"""The volume-preserving fit of the linear model, as a Warp function.
+
+Müller et al. 2005 (§4.2) keep the volume of the linear goal map
+A = A_pq A_qq⁻¹ by dividing it by cbrt(det A). That map is not the minimiser
+of the residual the fit stands for, so the goal forces it gives are not the
+gradient of any energy: crushing, inverting or strongly stretching impacts
+feed energy into the linear modes (tools/extremes.py measured an undamped
+beta = 1 sphere gaining 207x its energy scale, a quadratic one exploding).
+
+Here the goal map is instead the volume-preserving map closest to the
+least-squares one, in the metric of the rest shape:
+
+    A* = argmin over det A = 1 of  Σ m |A q - A₀ q|² = tr((A - A₀) A_qq (A - A₀)ᵀ),
+
+with A₀ = A_pq A_qq⁻¹. Since A₀ minimises Σ m |A q - (x - c)|² and the
+residual splits as that minimum plus the term above, A* is also the
+minimiser of the fit residual over {det A = 1}: the goal forces are the
+gradient of an energy (the envelope theorem), and because every rotation is
+in the set, the goal is never farther from the positions than the rigid
+goal. No determinant threshold and no stretch limit are needed.
+
+Solution: with any factor F, F Fᵀ = A_qq, and B = A F the problem is the
+Frobenius-nearest B to B₀ = A₀ F with det B = det F. From the SVD
+B₀ = U diag(s) Vᵀ (Warp's svd3 returns det U = det V = +1, so an inverted
+fit has a negative s), B = U diag(s') Vᵀ with s'ᵢ (s'ᵢ - sᵢ) = μ for one
+Lagrange multiplier μ, each s'ᵢ a root (sᵢ ± sqrt(sᵢ² + 4μ)) / 2. The
+minimiser takes the + root for the two larger sᵢ and either root for the
+smallest, s₃: a fit stretched so much that even μ = -s₃²/4 leaves
+det > 1 is brought to volume by squashing its thinnest direction (the −
+root), which is much closer than shrinking it uniformly. Both branches are
+one curve in τ = s'₃ > 0: μ = τ (τ - s₃), and τ is the root of
+log τ + log s'₁(μ) + log s'₂(μ) = log det F, found by a safeguarded Newton
+iteration (bisection where a Newton step leaves the bracket) from the
+uniform-scale guess.
+
+The builder stores G = F⁻¹ = A_qq^(-1/2) per group (zero for planar, collinear
+or point rest shapes, which have no volume to keep: the rotation is used
+there). Then B₀ = A_pq Gᵀ and A = B G. A plastic rest shape S_p q has
+A_qq = S_p A_qq₀ S_pᵀ, so G_p = G S_p⁻¹. Everything is scaled so that the
+target determinant is 1: scale invariant for objects of any size and mass.
+"""
+
+import functools
+
+import warp as wp
+
+from .types import types_for
+
+# Newton tolerance on log det (computed in float64), and the iteration caps.
+LOG_DET_TOL = 1.0e-13
+NEWTON_ITERATIONS = 40
+BRACKET_ITERATIONS = 60
+GOLDEN_ITERATIONS = 40
+
+
+@functools.cache
+def nearest_volume_preserving_func(scalar):
+    """Returns ``nearest(apq: mat33, G: mat33, R: mat33) -> (A*, A0, ok)`` in precision ``scalar``.
+
+    ``apq`` = A_pq (centred), ``G`` = A_qq^(-1/2) (or any G with GᵀG = A_qq⁻¹),
+    ``R`` the rotation returned where the rest shape has no volume (det G <= 0:
+    ``ok`` False). A0 = A_pq GᵀG is the unconstrained linear fit. The fit is
+    computed in float64 for both precisions: Warp's float32 svd3 was off by
+    2e-3 on a moderately anisotropic fit (measured against NumPy), and the
+    cost is per group, not per vertex.
+    """
+    nearest64 = _nearest_func64()
+    if scalar == wp.float64:
+        return nearest64
+    mat33 = types_for(scalar).mat33
+
+    @wp.func
+    def nearest(apq: mat33, G: mat33, R: mat33):
+        A, A0, ok = nearest64(wp.mat33d(apq), wp.mat33d(G), wp.mat33d(R))
+        return mat33(A), mat33(A0), ok
+
+    return nearest
+
+
+@functools.cache
+def _nearest_func64():
+    scalar = wp.float64
+    t = types_for(scalar)
+    vec3, mat33 = t.vec3, t.mat33
+    tol = scalar(LOG_DET_TOL)
+
+    @wp.func
+    def radius(si: scalar, mu: scalar) -> scalar:
+        # sqrt(sᵢ² + 4 mu), floored at 0; the + root of t² - sᵢ t - mu is (sᵢ + radius) / 2.
+        return wp.sqrt(wp.max(si * si + scalar(4.0) * mu, scalar(0.0)))
+
+    @wp.func
+    def values(tau: scalar, s1: scalar, s2: scalar, s3: scalar) -> vec3:
+        # (s'₁, s'₂, s'₃) on the curve s'₃ = τ, mu = τ (τ - s₃).
+        mu = tau * (tau - s3)
+        return vec3(scalar(0.5) * (s1 + radius(s1, mu)), scalar(0.5) * (s2 + radius(s2, mu)), tau)
+
+    @wp.func
+    def log_det(tau: scalar, s1: scalar, s2: scalar, s3: scalar) -> scalar:
+        # g(τ) = log s'₁ + log s'₂ + log s'₃, the log det of the candidate (target 0).
+        sp = values(tau, s1, s2, s3)
+        return wp.log(sp[0]) + wp.log(sp[1]) + wp.log(sp[2])
+
+    @wp.func
+    def slope(tau: scalar, s1: scalar, s2: scalar, s3: scalar, sp: vec3) -> scalar:
+        # dg/dτ = 1/τ + (dmu/dτ) Σ d log s'ᵢ/dmu, with dmu/dτ = 2τ - s₃ and
+        # d log s'ᵢ/dmu = 1 / (s'ᵢ rᵢ); |2τ - s₃| <= rᵢ, so the ratio is bounded.
+        mu = tau * (tau - s3)
+        w = scalar(2.0) * tau - s3
+        r1 = radius(s1, mu)
+        r2 = radius(s2, mu)
+        d = scalar(1.0) / tau
+        if r1 > scalar(0.0):
+            d += (w / r1) / sp[0]
+        if r2 > scalar(0.0):
+            d += (w / r2) / sp[1]
+        return d
+
+    @wp.func
+    def solve(lo: scalar, hi: scalar, tau: scalar, s1: scalar, s2: scalar, s3: scalar):
+        # The root of g in (lo, hi), g(lo) < 0 < g(hi), from tau: safeguarded Newton.
+        for _ in range(NEWTON_ITERATIONS):
+            sp = values(tau, s1, s2, s3)
+            gv = wp.log(sp[0]) + wp.log(sp[1]) + wp.log(sp[2])
+            if wp.abs(gv) < tol:
+                break
+            if gv > scalar(0.0):
+                hi = tau
+            else:
+                lo = tau
+            step = tau - gv / slope(tau, s1, s2, s3, sp)
+            if not (step > lo and step < hi):
+                step = scalar(0.5) * (lo + hi)
+            tau = step
+        return values(tau, s1, s2, s3)
+
+    @wp.func
+    def distance2(sp: vec3, s1: scalar, s2: scalar, s3: scalar) -> scalar:
+        return (sp[0] - s1) * (sp[0] - s1) + (sp[1] - s2) * (sp[1] - s2) + (sp[2] - s3) * (sp[2] - s3)
+
+    @wp.func
+    def nearest(apq: mat33, G: mat33, R: mat33):
+        det_g = wp.determinant(G)
+        if not (det_g > scalar(0.0)):
+            return R, R, False
+        # B₀ scaled by 1/cbrt(det F) = cbrt(det G): the target det B is 1.
+        k = wp.cbrt(det_g)
+        B0 = (apq * wp.transpose(G)) * k
+        A0 = (B0 * G) * (scalar(1.0) / k)
+        U = mat33()
+        s = vec3()
+        V = mat33()
+        wp.svd3(B0, U, s, V)
+        # i3: the smallest (signed) singular value; i1, i2 the others.
+        i3 = int(0)
+        if s[1] < s[i3]:
+            i3 = int(1)
+        if s[2] < s[i3]:
+            i3 = int(2)
+        i1 = (i3 + 1) % 3
+        i2 = (i3 + 2) % 3
+        s1 = s[i1]
+        s2 = s[i2]
+        s3 = s[i3]
+        # τ_j = max(s₃/2, 0) joins the two branches; above it g increases.
+        tau_j = wp.max(scalar(0.5) * s3, scalar(0.0))
+        # On the − branch s'ᵢ <= sᵢ, so g <= log(τ s₁ s₂): roots there need
+        # s₁ s₂ s₃ >= 2 (a fit of twice the volume or more) and τ >= 1/(s₁ s₂).
+        minus = s3 > scalar(0.0) and s1 * s2 * s3 >= scalar(2.0)
+        best = vec3(scalar(0.0))
+        found = False
+        g_j = scalar(-1.0)
+        if tau_j > scalar(0.0):
+            g_j = log_det(tau_j, s1, s2, s3)
+        if g_j < scalar(0.0):
+            # The + branch root: bracket (τ_j, hi), uniform-scale guess.
+            lo = tau_j
+            hi = wp.max(scalar(1.0), scalar(2.0) * tau_j)
+            for _ in range(BRACKET_ITERATIONS):
+                if log_det(hi, s1, s2, s3) > scalar(0.0):
+                    break
+                lo = hi
+                hi = scalar(2.0) * hi
+            tau = scalar(0.5) * (lo + hi)
+            det_s = s1 * s2 * s3
+            if det_s > scalar(0.0):
+                guess = wp.cbrt(scalar(1.0) / det_s) * s3
+                if guess > lo and guess < hi:
+                    tau = guess
+            best = solve(lo, hi, tau, s1, s2, s3)
+            found = True
+        if minus:
+            # The leftmost − branch root, below the maximum of g on
+            # [1/(s₁ s₂), τ_j] (golden-section search), if that maximum is > 0.
+            a = scalar(1.0) / (s1 * s2)
+            b = tau_j
+            for _ in range(GOLDEN_ITERATIONS):
+                c = b - scalar(0.6180339887498949) * (b - a)
+                d = a + scalar(0.6180339887498949) * (b - a)
+                if log_det(c, s1, s2, s3) > log_det(d, s1, s2, s3):
+                    b = d
+                else:
+                    a = c
+            peak = scalar(0.5) * (a + b)
+            if log_det(peak, s1, s2, s3) > scalar(0.0):
+                lo = scalar(1.0) / (s1 * s2)
+                cand = solve(lo, peak, scalar(0.5) * (lo + peak), s1, s2, s3)
+                if not found or distance2(cand, s1, s2, s3) < distance2(best, s1, s2, s3):
+                    best = cand
+                found = True
+        sp = vec3()
+        sp[i1] = best[0]
+        sp[i2] = best[1]
+        sp[i3] = best[2]
+        return (U * wp.diag(sp) * wp.transpose(V) * G) * (scalar(1.0) / k), A0, True
+
+    return nearest
