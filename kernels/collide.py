@@ -31,7 +31,7 @@ import functools
 
 import warp as wp
 
-from .contact import collider_struct, ground_response_func, static_contacts_func
+from .contact import collider_struct, ground_response_func, static_contacts_func, store_above_func
 from .sdf import sdf_funcs
 from .types import types_for
 
@@ -53,6 +53,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     the gap): fast objects do not tunnel or sink deep before they meet.
     """
     st = types_for(storage)
+    local = storage == wp.float32  # positions relative to each object's origin (State.origin)
     t = types_for(compute)
     scalar = compute
     vec3, mat33 = t.vec3, t.mat33
@@ -83,6 +84,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         # State in:
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
+        origin: wp.array(dtype=wp.vec3d),
         object_lower: wp.array(dtype=wp.vec3f),
         object_upper: wp.array(dtype=wp.vec3f),
         object_center: wp.array(dtype=st.vec3),
@@ -106,14 +108,19 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
             if b != a:
                 lo = vec3(object_lower[b]) - vec3(thickness)
                 hi = vec3(object_upper[b]) + vec3(thickness)
+                # Positions relative to b's centre, from each object's origin.
                 c = vec3(object_center[b])
+                oa = vec3(scalar(0.0))
+                if wp.static(local):
+                    oa = vec3(origin[a])
+                    c = c + vec3(origin[b])
                 F = mat33(object_frame[b])
                 F_inv = wp.inverse(F)
                 F_inv_t = wp.transpose(F_inv)
                 g = object_grid[b]
                 b0 = object_vertex_start[b]
                 for i in range(a0, a1):
-                    p = vec3(x[i])
+                    p = vec3(x[i]) + oa
                     if p[0] >= lo[0] and p[1] >= lo[1] and p[2] >= lo[2]:
                         if p[0] <= hi[0] and p[1] <= hi[1] and p[2] <= hi[2]:
                             phi, grad, node = sample(
@@ -214,11 +221,13 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
 def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
     """Returns the kernel applying the shards' contact buffers; launch with dim = vertices of a shard."""
     st = types_for(storage)
+    local = storage == wp.float32  # positions relative to each object's origin (State.origin)
     t = types_for(compute)
     scalar = compute
     vec3 = t.vec3
     ground_response = ground_response_func(scalar)
     static_contacts = static_contacts_func(scalar, storage)
+    store_above = store_above_func(scalar, storage)
     Colliders = collider_struct(storage)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -242,6 +251,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         # State in/out:
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
+        origin: wp.array(dtype=wp.vec3d),
     ):
         i = wp.tid() + vertex_offset
         o = vertex_object[i]
@@ -261,13 +271,25 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
             # collide_kernel): the sums are about the means.
             xn = vec3(x[i]) + sdx
             vn = vec3(v[i]) + sdv
+            # Static contacts in world coordinates (see the step kernel).
+            xw = xn
+            if wp.static(local):
+                xw = xn + vec3(origin[o])
+            xo = xw
             if wp.static(ground):
-                xn, vn = ground_response(
-                    xn, vn, ground_height, ground_restitution, ground_friction, bounce_speed, h
+                xo, vn = ground_response(
+                    xo, vn, ground_height, ground_restitution, ground_friction, bounce_speed, h
                 )
             if wp.static(colliders):
-                xn, vn = static_contacts(xn, vn, static_colliders, bounce_speed, h)
-            x[i] = st.vec3(xn)
+                xo, vn = static_contacts(xo, vn, static_colliders, bounce_speed, h)
+            if wp.static(local):
+                xn = xn + (xo - xw)
+            else:
+                xn = xo
+            if wp.static(local and ground):
+                x[i] = store_above(xn, vec3(origin[o]), ground_height)
+            else:
+                x[i] = st.vec3(xn)
             v[i] = st.vec3(vn)
 
     return apply_contacts

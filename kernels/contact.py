@@ -193,9 +193,15 @@ def collider_distance_func(scalar):
                 d = p - cp
                 r = wp.length(d)
                 phi = scalar(query.sign) * r
-                if r > scalar(1.0e-9):
+                if r > scalar(1.0e-9) and query.sign > wp.float32(0.0):
                     n = d * (scalar(query.sign) / r)
                 else:
+                    # Inside (or on the surface): out along the nearest face's
+                    # normal. d / r would point anywhere for a vertex resting a
+                    # rounding error under the surface (the closest point is
+                    # float32), and the response zeroes the velocity along n:
+                    # a box sliding down a frictionless mesh ramp lost 6% of
+                    # its travel and drifted sideways.
                     n = vec3(wp.mesh_eval_face_normal(mesh, query.face))
         return phi, n
 
@@ -235,3 +241,28 @@ def static_contacts_func(scalar, storage):
         return xo, vo
 
     return static_contacts
+
+
+@functools.cache
+def store_above_func(scalar, storage):
+    """Returns ``store_above(x_local, origin, height) -> storage vec3``: x stored on or above the ground.
+
+    A local position (relative to a float64 origin) rounded to float32 may
+    land a fraction of its ulp below the plane it was projected onto; this
+    rounds its z up until ``origin + stored >= height`` in float64, which is
+    how :meth:`State.positions` adds them.
+    """
+    vec3 = types_for(scalar).vec3
+    svec3 = types_for(storage).vec3
+
+    @wp.func
+    def store_above(x: vec3, origin: vec3, height: scalar):
+        xs = svec3(x)
+        for _ in range(4):
+            z = scalar(xs[2])
+            if origin[2] + z >= height:
+                break
+            xs[2] = storage(z + wp.max(wp.abs(z), scalar(1.0e-30)) * scalar(1.2e-7))
+        return xs
+
+    return store_above

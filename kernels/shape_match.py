@@ -38,11 +38,16 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from .contact import collider_struct, ground_response_func, static_contacts_func
+from .contact import collider_struct, ground_response_func, static_contacts_func, store_above_func
 from .polar import polar_rotation_func
 from .types import MODEL_LINEAR, MODEL_QUADRATIC, MODEL_RIGID, types_for
 from .volume import nearest_volume_preserving_func
 
+# float32 storage keeps positions relative to a per-object float64 origin
+# (``State.origin``); the origin moves to the object's first vertex when that
+# vertex is farther from it than this many RMS radii of the object's first
+# group, so the stored offsets stay of the object's size.
+REBASE_DISTANCE = 4.0
 # A plastic rest-shape update whose determinant falls below this is dropped
 # (the update S_p <- (I + h c (S - I)) S_p is then close to singular).
 PLASTIC_DET_MIN = 1.0e-2
@@ -158,19 +163,24 @@ def step_kernel(scalar, features: StepFeatures):
 
     Launch it with ``dim`` = number of objects of the shard and
     ``object_offset`` = its first object; it updates the state in place
-    (each thread owns its object's vertices and groups).
+    (each thread owns its object's vertices and groups). With float32
+    storage, positions are relative to the object's ``origin`` (float64),
+    which the kernel moves along with the object (:data:`REBASE_DISTANCE`);
+    contacts, bounds and diagnostics are in world coordinates.
     """
     f = features
     # Arrays are stored in `storage` precision (st), arithmetic is in
     # `scalar` precision (t): float64 when accumulating float32 in float64.
     storage = scalar
     scalar = compute_scalar(storage, features)
+    local = storage == wp.float32
     st = types_for(storage)
     t = types_for(scalar)
     vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
     ground = ground_response_func(scalar)
     static_contacts = static_contacts_func(scalar, storage)
+    store_above = store_above_func(scalar, storage)
     nearest_volume_preserving = nearest_volume_preserving_func(scalar)
     squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
 
@@ -347,25 +357,40 @@ def step_kernel(scalar, features: StepFeatures):
         ground_friction: scalar,
         bounce_speed: scalar,
         colliders: Colliders,
+        org: vec3,
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
         diag_goal: wp.array(dtype=st.vec3),
     ):
-        # Moves vertex i towards its goal x[i] + d.
+        # Moves vertex i towards its goal x[i] + d (org: the object's origin).
         xi = vec3(x[i])
         if wp.static(f.diagnostics):
-            diag_goal[i] = st.vec3(xi + d)
+            diag_goal[i] = st.vec3((xi + d) + org)
         if wp.static(f.pins):
             if vertex_pinned[i] != wp.uint8(0):
                 v[i] = st.vec3(storage(0.0))
                 return xi
         vi = keep * vec3(v[i]) + ah * d + hg
         xn = xi + h * vi
-        if wp.static(f.ground):
-            xn, vi = ground(xn, vi, ground_height, ground_restitution, ground_friction, bounce_speed, h)
-        if wp.static(f.colliders):
-            xn, vi = static_contacts(xn, vi, colliders, bounce_speed, h)
-        x[i] = st.vec3(xn)
+        if wp.static(f.ground or f.colliders):
+            # Contacts in world coordinates; a local position takes the
+            # response's change only, so an untouched vertex keeps its digits.
+            xw = xn
+            if wp.static(local):
+                xw = xn + org
+            xo = xw
+            if wp.static(f.ground):
+                xo, vi = ground(xo, vi, ground_height, ground_restitution, ground_friction, bounce_speed, h)
+            if wp.static(f.colliders):
+                xo, vi = static_contacts(xo, vi, colliders, bounce_speed, h)
+            if wp.static(local):
+                xn = xn + (xo - xw)
+            else:
+                xn = xo
+        if wp.static(local and f.ground):
+            x[i] = store_above(xn, org, ground_height)
+        else:
+            x[i] = st.vec3(xn)
         v[i] = st.vec3(vi)
         return xn
 
@@ -405,6 +430,7 @@ def step_kernel(scalar, features: StepFeatures):
         v: wp.array(dtype=st.vec3),
         group_rotation: wp.array(dtype=st.quat),
         group_plastic: wp.array(dtype=st.mat33),
+        origin: wp.array(dtype=wp.vec3d),
         # Scratch:
         vertex_goal_sum: wp.array(dtype=vec3),
         # Out, for the contact stage (collisions only):
@@ -436,6 +462,9 @@ def step_kernel(scalar, features: StepFeatures):
         keep = scalar(object_keep[o])
         hg = h * gravity
         Sp = wp.identity(3, dtype=scalar)
+        org = vec3(scalar(0.0))
+        if wp.static(local):
+            org = vec3(origin[o])
 
         # Bounds and centroid of the updated positions (relative to the first
         # vertex), and the linear goal map (a rotation for clustered objects),
@@ -489,7 +518,7 @@ def step_kernel(scalar, features: StepFeatures):
             )  # fmt: skip
             c = r + shift
             if wp.static(f.diagnostics):
-                diag_centroid[g] = st.vec3(c)
+                diag_centroid[g] = st.vec3(c + org)
             c = c - t0
             frame = TL
             for i in range(start, end):
@@ -501,7 +530,7 @@ def step_kernel(scalar, features: StepFeatures):
                 d = (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
                 xn = integrate(
                     i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                    ground_friction, bounce_speed, colliders, x, v, diag_goal,
+                    ground_friction, bounce_speed, colliders, org, x, v, diag_goal,
                 )  # fmt: skip
                 if wp.static(f.collisions):
                     new_m += scalar(vertex_mass[i])
@@ -555,7 +584,7 @@ def step_kernel(scalar, features: StepFeatures):
                         frame = R
                     c = r + shift
                     if wp.static(f.diagnostics):
-                        diag_centroid[g] = st.vec3(c)
+                        diag_centroid[g] = st.vec3(c + org)
                     c = c - t0
                     for k in range(m0, m1):
                         i = group_members[k]
@@ -570,17 +599,33 @@ def step_kernel(scalar, features: StepFeatures):
                     vertex_goal_sum[i] = vec3(scalar(0.0))
                     xn = integrate(
                         i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                        ground_friction, bounce_speed, colliders, x, v, diag_goal,
+                        ground_friction, bounce_speed, colliders, org, x, v, diag_goal,
                     )  # fmt: skip
                     if wp.static(f.collisions):
                         new_m += scalar(vertex_mass[i])
                         new_md += scalar(vertex_mass[i]) * (xn - r0)
                         lo = wp.min(lo, xn)
                         hi = wp.max(hi, xn)
+        shift = vec3(scalar(0.0))
+        if wp.static(local):
+            # Keep the origin near the object: move it to the first vertex
+            # once that is more than REBASE_DISTANCE radii away.
+            first = vec3(x[start])
+            size = scalar(1.0) / scalar(group_quad_inv_size[g0])
+            if wp.length(first) > scalar(REBASE_DISTANCE) * size:
+                shift = first
+                origin[o] = origin[o] + wp.vec3d(shift)
+                for i in range(start, end):
+                    x[i] = st.vec3(vec3(x[i]) - shift)
         if wp.static(f.collisions):
-            object_lower[o] = wp.vec3f(lo)
-            object_upper[o] = wp.vec3f(hi)
-            object_center[o] = st.vec3(r0 + new_md / new_m)
+            # World bounds for the broad phase, rounded outwards to float32.
+            lo_w = lo + org
+            hi_w = hi + org
+            pad_lo = vec3(wp.abs(lo_w[0]), wp.abs(lo_w[1]), wp.abs(lo_w[2])) * scalar(2.5e-7)
+            pad_hi = vec3(wp.abs(hi_w[0]), wp.abs(hi_w[1]), wp.abs(hi_w[2])) * scalar(2.5e-7)
+            object_lower[o] = wp.vec3f(lo_w - pad_lo)
+            object_upper[o] = wp.vec3f(hi_w + pad_hi)
+            object_center[o] = st.vec3((r0 + new_md / new_m) - shift)
             object_frame[o] = st.mat33(frame)
 
     return shape_match_step

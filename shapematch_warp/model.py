@@ -183,6 +183,20 @@ class Model:
     grid_nearest: wp.array | None = None
 
     @property
+    def local_frames(self) -> bool:
+        """True if positions are stored relative to a per-object float64 origin (float32 storage).
+
+        float32 rounds a position to eps |x|: 0.5 mm at 10 km from the world
+        origin, every substep, and nothing removes that noise (a resting
+        object random-walks, elastic modes pick it up). Relative to an origin
+        near the object the stored numbers are of the object's size; the
+        step kernel moves the origin along when the object has travelled
+        away from it (:data:`REBASE_DISTANCE`). float64 storage keeps world
+        positions (origins stay zero).
+        """
+        return self.scalar == wp.float32
+
+    @property
     def has_linear(self) -> bool:
         """True if any object uses the linear model."""
         return bool(np.any(self.host_object_model == MODEL_LINEAR))
@@ -197,12 +211,17 @@ class Model:
         t = types_for(self.scalar)
         with wp.ScopedDevice(self.device):
             eye = np.broadcast_to(np.eye(3), (self.group_count if self.has_plasticity else 1, 3, 3))
-            return State(
-                x=wp.array(self.initial_positions, dtype=t.vec3),
+            state = State(
+                x=wp.zeros(self.vertex_count, dtype=t.vec3),
                 v=wp.array(self.initial_velocities, dtype=t.vec3),
                 group_rotation=wp.array(self.initial_rotations, dtype=t.quat),
                 group_plastic=wp.array(np.ascontiguousarray(eye), dtype=t.mat33),
+                origin=wp.zeros(self.object_count, dtype=wp.vec3d),
+                local_frames=self.local_frames,
+                vertex_start=self.host_object_vertex_start,
             )
+        state.set_positions(self.initial_positions)
+        return state
 
 
 @dataclass
@@ -210,18 +229,43 @@ class State:
     """What a substep changes.
 
     Attributes:
-        x: vertex positions [m], shape [V], vec3.
+        x: vertex positions [m] relative to their object's ``origin``, shape [V], vec3
+            (world positions where origins are zero: float64 storage). Read and write
+            world positions with :meth:`positions` and :meth:`set_positions`.
         v: vertex velocities [m/s], shape [V], vec3.
         group_rotation: rotation of each group's match (quaternion x, y, z, w),
             shape [G]; the warm start of the iterative polar decomposition.
         group_plastic: plastic deformation S_p of each group's rest shape (symmetric,
             det 1), shape [G] (size 1 when no object is plastic), mat33.
+        origin: world position [m] of each object's local frame, shape [O], float64 vec3
+            (see :attr:`Model.local_frames`).
+        local_frames: whether ``x`` is relative to ``origin`` (else origins stay zero).
+        vertex_start: host copy of the model's first vertex of each object, [O + 1].
     """
 
     x: wp.array
     v: wp.array
     group_rotation: wp.array
     group_plastic: wp.array
+    origin: wp.array
+    local_frames: bool
+    vertex_start: np.ndarray
+
+    def positions(self) -> np.ndarray:
+        """World vertex positions [m], float64, shape [V, 3] (waits for the device)."""
+        x = self.x.numpy().astype(np.float64)
+        if self.local_frames:
+            x += np.repeat(self.origin.numpy(), np.diff(self.vertex_start), axis=0)
+        return x
+
+    def set_positions(self, x: np.ndarray) -> None:
+        """Sets the world vertex positions [m], shape [V, 3]; origins move to each object's first vertex."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        if self.local_frames:
+            origin = x[self.vertex_start[:-1]]
+            self.origin.assign(origin)
+            x = x - np.repeat(origin, np.diff(self.vertex_start), axis=0)
+        self.x.assign(x.astype(np.float32 if self.x.dtype == wp.vec3f else np.float64))
 
     def assign(self, other: State) -> None:
         """Copies ``other`` into this state (no allocation)."""
@@ -229,3 +273,4 @@ class State:
         self.v.assign(other.v)
         self.group_rotation.assign(other.group_rotation)
         self.group_plastic.assign(other.group_plastic)
+        self.origin.assign(other.origin)

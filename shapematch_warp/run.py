@@ -205,14 +205,14 @@ def run_scene(
                     writer.add_static_mesh(
                         collider.name, *collider_display_mesh(collider, scene.ground_half_size())
                     )
-                writer.write_frame(0, state.x.numpy())
+                writer.write_frame(0, state.positions())
             if progress is not None:
                 progress(0, frames)
             for frame in range(1, frames + 1):
                 t = time.perf_counter()
                 solver.advance(state, sim.substeps)
                 if writer is not None:
-                    x = state.x.numpy()  # waits for the device, so the timing is honest
+                    x = state.positions()  # waits for the device, so the timing is honest
                     simulate_seconds += time.perf_counter() - t
                     # A NaN would stop the writer with a less helpful message.
                     if not np.isfinite(np.sum(x, dtype=np.float64)):
@@ -227,7 +227,7 @@ def run_scene(
                 if progress is not None:
                     progress(frame, frames)
             if writer is None:
-                x = state.x.numpy()
+                x = state.positions()
                 if not np.isfinite(np.sum(x, dtype=np.float64)):
                     raise SimulationError(
                         f"positions of object {_first_bad_object(model, x)!r} became non-finite "

@@ -238,7 +238,7 @@ class Solver:
                     types_for(s).vec3(*m.gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
                     m.colliders,
                     first, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed),
-                    state.x, state.v, state.group_rotation, state.group_plastic,
+                    state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
                     self.vertex_goal_sum, *self._frame_out,
                     d.centroid, d.apq, d.rotation, d.transform, d.goal,
                 ]  # fmt: skip
@@ -262,7 +262,7 @@ class Solver:
                 m.grid_distance, m.grid_nearest, m.object_mass, m.vertex_mass, m.vertex_pinned,
                 s(c.thickness), s(c.restitution), s(c.friction),
                 first, s(self.dt), s(self.bounce_speed), self._bvh.id,
-                state.x, state.v, lower, upper, center, frame,
+                state.x, state.v, state.origin, lower, upper, center, frame,
                 k, self._contact_dx, self._contact_dv, self._contact_n,
                 self._object_dx, self._object_dv, self._object_n,
             ]  # fmt: skip
@@ -277,7 +277,7 @@ class Solver:
                 s(self._ground[0]), s(self._ground[1]), s(self._ground[2]), m.colliders,
                 v0, s(self.dt), s(self.bounce_speed), self._vertex_object,
                 self._contact_dx, self._contact_dv, self._contact_n, self._object_dx, self._object_dv,
-                state.x, state.v,
+                state.x, state.v, state.origin,
             ]  # fmt: skip
             apply.append(
                 wp.launch(self._apply, dim=v1 - v0, inputs=inputs, device=self.device, record_cmd=True)

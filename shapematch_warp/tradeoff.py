@@ -290,14 +290,14 @@ def simulate(
     try:
         state = model.state()
         x = np.empty((frames + 1, model.vertex_count, 3))
-        x[0] = state.x.numpy()
+        x[0] = state.positions()
         seconds = np.empty(frames)
         for f in range(1, frames + 1):
             t = time.perf_counter()
             solver.advance(state, knobs.substeps)
             wp.synchronize_device(model.device)
             seconds[f - 1] = time.perf_counter() - t
-            x[f] = state.x.numpy()
+            x[f] = state.positions()
     finally:
         solver.close()
     return Trajectory(x, seconds)

@@ -63,14 +63,14 @@ class Scene:
     def set_state(self, state: State, x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Writes x, v into ``state`` and returns them as the device holds them (float64)."""
         x, v = self.representable(x), self.representable(v)
-        state.x.assign(x.astype(self.dtype))
+        state.set_positions(x)
         state.v.assign(v.astype(self.dtype))
-        return x, v
+        return state.positions(), v
 
     @staticmethod
     def get_state(state: State) -> tuple[np.ndarray, np.ndarray]:
         """Positions and velocities of ``state`` as float64 [V, 3]."""
-        return state.x.numpy().astype(np.float64), state.v.numpy().astype(np.float64)
+        return state.positions(), state.v.numpy().astype(np.float64)
 
     @staticmethod
     def rotations(state: State) -> wp.array:

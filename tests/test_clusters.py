@@ -101,7 +101,7 @@ def test_one_cluster_over_the_whole_object_equals_the_plain_object():
 
     model, state, _, _b = _run(build, 50)
     assert model.group_count == 3  # both layouts collapse to one group
-    x = state.x.numpy().reshape(3, -1, 3)
+    x = state.positions().reshape(3, -1, 3)
     np.testing.assert_array_equal(x[1], x[0])
     np.testing.assert_array_equal(x[2], x[0])
 
@@ -147,7 +147,7 @@ def test_shared_vertices_get_the_mean_of_their_groups_goals(model_name):
     # Deform: bend the bar and add noise, so every group has its own fit.
     x0 = model.initial_positions.copy()
     x0[:, 2] += 0.1 * x0[:, 0] ** 2 + 0.01 * rng.standard_normal(len(x0))
-    state.x.assign(x0)
+    state.set_positions(x0)
     solver = Solver(model, H, diagnostics=True)
     solver.diagnostics.goal.fill_(float("inf"))
     solver.step(state)
@@ -179,7 +179,7 @@ def test_rest_shape_stays_at_rest_with_any_cluster_layout(model_name, clusters):
 
     model, state, _, _ = _run(build, 500, gravity=(0.0, 0.0, 0.0))
     assert model.group_count > 1
-    drift = np.abs(state.x.numpy() - model.initial_positions).max()
+    drift = np.abs(state.positions() - model.initial_positions).max()
     assert drift < REST_DRIFT_TOL * 1.0, drift
 
 
@@ -196,7 +196,7 @@ def _pinned_bar_deflection(counts, model_name="linear"):
             )  # fmt: skip
 
     model, state, _, _ = _run(build, 1200)
-    z = state.x.numpy()[:, 2]
+    z = state.positions()[:, 2]
     starts = model.host_object_vertex_start
     return [2.0 - 0.1 - z[starts[k] : starts[k + 1]].min() for k in range(len(counts))]
 
@@ -222,7 +222,7 @@ def _drop(plasticity, steps=1440, clusters=None, spread=1.0):
 
 
 def _heights(model, state):
-    z = state.x.numpy()[:, 2]
+    z = state.positions()[:, 2]
     s = model.host_object_vertex_start
     return [z[s[k] : s[k + 1]].max() - z[s[k] : s[k + 1]].min() for k in range(model.object_count)]
 
@@ -243,7 +243,7 @@ def test_plastic_dent_stays_after_unloading_and_is_bounded_by_max(clusters):
     # Unload: no gravity, no ground contact, 2 s more. The elastic sphere
     # springs back to its height; the plastic one keeps its dent.
     model.gravity = (0.0, 0.0, 0.0)
-    state.x.assign(state.x.numpy() + np.array([0.0, 0.0, 5.0], np.float32))
+    state.set_positions(state.positions() + np.array([0.0, 0.0, 5.0]))
     solver2 = Solver(model, H)
     for _ in range(960):
         solver2.step(state)
@@ -257,5 +257,5 @@ def test_without_yield_nothing_changes():
     # elastic one and the never-yielding plastic one must agree bitwise.
     _model, state, _, _ = _drop([None, Plasticity(1e9, 20.0, 0.5)], steps=480, spread=0.0)
     np.testing.assert_array_equal(state.group_plastic.numpy(), np.broadcast_to(np.eye(3), (2, 3, 3)))
-    x = state.x.numpy().reshape(2, -1, 3)
+    x = state.positions().reshape(2, -1, 3)
     np.testing.assert_array_equal(x[1], x[0])

@@ -37,7 +37,7 @@ def _box_on_ramp(friction, ramp="plane"):
 
 
 def _centroid(state):
-    return state.x.numpy().astype(np.float64).mean(axis=0)
+    return state.positions().mean(axis=0)
 
 
 @pytest.mark.parametrize("ramp", ["plane", "mesh"])
@@ -79,7 +79,7 @@ def _drop_onto(add_collider, inside):
     deepest = 0.0
     for _ in range(120):
         solver.advance(state, 8)
-        x = state.x.numpy().astype(np.float64)
+        x = state.positions()
         assert np.all(np.isfinite(x))
         deepest = max(deepest, float(inside(x).max()))
     return deepest, x

@@ -39,7 +39,7 @@ def test_head_on_spheres_do_not_interpenetrate_and_keep_momentum(substeps):
     worst = 0.0
     for _ in range(30 * substeps):  # 0.5 s
         solver.step(state)
-        x = state.x.numpy().astype(np.float64)
+        x = state.positions()
         worst = max(
             worst,
             penetration_depths(x[sa], x[sb], ball.faces).max(),
@@ -76,7 +76,7 @@ def test_pile_stays_apart_at_every_frame():
     worst_share = 0.0
     for _frame in range(120):  # 2 s
         solver.advance(state, scene.simulation.substeps)
-        x = state.x.numpy().astype(np.float64)
+        x = state.positions()
         assert np.all(np.isfinite(x))
         deep = np.zeros(len(x), bool)
         lo = np.array([x[s].min(axis=0) for s in slices])
@@ -113,9 +113,9 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     state = model.state()
     solver = Solver(model, 1.0 / (60 * substeps))
     solver.advance(state, 120 * substeps)  # 2 s to settle
-    x1 = state.x.numpy().astype(np.float64)
+    x1 = state.positions()
     solver.advance(state, 60 * substeps)  # 1 s more
-    x2 = state.x.numpy().astype(np.float64)
+    x2 = state.positions()
     v = state.v.numpy().astype(np.float64)
     slices = _slices(model)
     # At rest: no creeping (positions move < 5 mm in the last second), no jitter.

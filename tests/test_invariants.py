@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import reference as ref
 
-from shapematch_warp import Ground, Material, ModelBuilder
+from shapematch_warp import Ground, Material, ModelBuilder, Solver
+from shapematch_warp.kernels import shape_match
 from shapematch_warp.meshes import make_primitive
 
 EPS32 = float(np.finfo(np.float32).eps)
@@ -479,12 +480,15 @@ def test_drop_never_below_ground(make_scene, substeps, restitution):
     start = scene.ref.start
     for frame in range(120):
         solver.advance(state, substeps)
-        z = state.x.numpy()[:, 2]
+        z = state.positions()[:, 2]
         assert np.all(np.isfinite(z))
         assert z.min() >= low, f"frame {frame}: a vertex at z = {z.min()!r} below the ground at {height}"
         lowest = np.minimum(lowest, np.minimum.reduceat(z, start[:-1]))
-    # Every object landed on the plane.
-    np.testing.assert_array_equal(lowest, low)
+    # Every object landed on the plane: exactly in float64; in float32, whose
+    # positions are offsets from a float64 origin near the object, rounded up
+    # onto it by at most an ulp of the offset (offsets here are < 4 m: 4.8e-7 m).
+    assert np.all(lowest >= low)
+    np.testing.assert_allclose(lowest, low, rtol=0.0, atol=0.0 if scene.dtype == np.float64 else 4.8e-7)
 
 
 # ---------------------------------------------------------------------------
@@ -713,3 +717,38 @@ def test_inverted_flat_and_corner_shapes(make_scene, precision, polar):
         if specs[k].vertices is BOX.vertices or specs[k].vertices is ICO1.vertices:
             _, apq, _, _ = ref.goal_map(o, x[scene.ref.slice(k)])
             assert np.linalg.det(apq[:, :3]) > 0, f"object {k} ({o.model}) still inverted"
+
+
+def test_float32_positions_are_offsets_from_a_moving_float64_origin():
+    """float32 storage keeps x relative to State.origin, which follows a flying object.
+
+    A sphere 10 km out thrown at 50 m/s for 2 s without gravity: the stored
+    offsets stay within a few object sizes (REBASE_DISTANCE RMS radii), the
+    origin moves along, and the world positions match a float64 run to float32
+    resolution of the offsets, not of the 10 km coordinates (ulp 1e-3 m).
+    """
+    mesh = make_primitive("icosphere", radius=0.5, subdivisions=2)
+    runs = {}
+    for precision in ("float32", "float64"):
+        b = ModelBuilder(gravity=NO_GRAVITY)
+        b.add_object(mesh.vertices, mesh.faces, Material("linear", stiffness=2e3, beta=0.5),
+                     position=(7071.0, 7071.0, 3.0), velocity=(50.0, 0.0, 0.0),
+                     angular_velocity=(0.0, 0.0, 2.0))  # fmt: skip
+        model = b.finalize("cpu", precision)
+        state = model.state()
+        assert model.local_frames == (precision == "float32")
+        # Offsets < 1 m: float32 rounds them by half an ulp, < 6e-8 m (the world coordinates: 5e-4 m).
+        np.testing.assert_allclose(state.positions(), model.initial_positions, rtol=0, atol=6e-8)
+        origin0 = state.origin.numpy().copy()
+        Solver(model, 1.0 / 480, threads=1).advance(state, 960)
+        runs[precision] = state.positions()
+        if precision == "float32":
+            moved = state.origin.numpy()[0] - origin0[0]
+            assert moved[0] > 90.0, moved  # the origin followed the object (100 m)
+            radius = np.linalg.norm(mesh.vertices, axis=1).max()
+            assert np.abs(state.x.numpy()).max() < (shape_match.REBASE_DISTANCE + 2) * radius
+        else:
+            assert not state.origin.numpy().any()
+    err = np.abs(runs["float32"] - runs["float64"]).max()
+    # 2 s of float32 offsets (ulp 6e-8 m at 0.5 m) against ulp 1e-3 m of world coordinates.
+    assert err < 1e-4, err

@@ -102,7 +102,7 @@ def _run_default(name):
         state = model.state()
         for _ in range(scene.simulation.frames):
             solver.advance(state, scene.simulation.substeps)
-        x = state.x.numpy().astype(np.float64)
+        x = state.positions()
     finally:
         solver.close()
     starts = model.host_object_vertex_start

@@ -235,18 +235,12 @@ def _far(gravity, ground):
     return Setup(far, 1.0 / 480, 960, far_reference=near)
 
 
-# Known engine limitations, with the figures measured on these cases (Warp
-# 1.19, CPU). (The volume normalisation A / cbrt(det A), which fed energy into
-# eight of these cases, was replaced by the nearest volume-preserving fit,
-# kernels/volume.py: those cases pass now.)
-_FLOAT32_FAR = (
-    "float32 storage 10 km out rounds positions to 2.4e-4 m each substep; undamped elastic modes "
-    "random-walk on that noise"
-)
-
-
-def _known(figure: str, cause: str) -> str:
-    return f"{cause}: {figure}"
+# A case that fails because of a known engine limitation takes
+# ``known_issue="cause: measured figure"`` (a strict xfail in
+# tests/test_extremes.py). None is known now: the eight cases the volume
+# normalisation A / cbrt(det A) failed pass with the nearest volume-preserving
+# fit (kernels/volume.py), and the three float32 cases far from the origin with
+# positions stored relative to a per-object float64 origin (State.origin).
 
 
 CASES: list[Case] = [
@@ -405,13 +399,11 @@ CASES: list[Case] = [
         "far_10km_flight",
         "float32, 10 km from the origin, spinning in free flight; shape vs float64 at the origin",
         lambda: _far(NO_GRAVITY, ground=False),
-        known_issue=_known("shape off by 8.3e-3 L after 2 s (float64: 0)", _FLOAT32_FAR),
     ),
     Case(
         "far_10km_drop",
         "float32, 10 km from the origin, dropped on the ground; shape vs float64 at the origin",
         lambda: _far(G, ground=True),
-        known_issue=_known("shape off by 1.1e-2 L after 2 s (float64: 0)", _FLOAT32_FAR),
     ),
     Case(
         "plane",
@@ -505,21 +497,10 @@ CASES: list[Case] = [
                     drift_after=0,
                 )
             ),
-            known_issue=issue,
         )
-        for name, where, x, issue in (
-            ("rest_100k", "1.5 m from the origin", 0.0, None),
-            (
-                "rest_100k_6m",
-                "6 m from the origin",
-                6.0,
-                _known(
-                    "drift 1.3e-4 to 1.8e-4 L (about 160 float32 ulps of the position, a random walk of "
-                    "half an ulp per substep; 3.4e-5 L at 1.5 m, 5e-4 L at 22 m; float64: 1e-7 L)",
-                    "float32 storage rounds the positions of a resting object every substep, and nothing "
-                    "pulls its free (rigid) modes back",
-                ),
-            ),
+        for name, where, x in (
+            ("rest_100k", "1.5 m from the origin", 0.0),
+            ("rest_100k_6m", "6 m from the origin", 6.0),
         )
     ],
     Case(
@@ -627,7 +608,7 @@ def _goal_energy(model, setup: Setup, x: np.ndarray, v: np.ndarray) -> np.ndarra
     solver = Solver(model, setup.dt, diagnostics=True, threads=1, **setup.solver)
     try:
         state = model.state()
-        state.x.assign(x.astype(state.x.numpy().dtype))
+        state.set_positions(x)
         state.v.assign(v.astype(state.v.numpy().dtype))
         solver.step(state)
         d = solver.diagnostics
@@ -662,8 +643,8 @@ def _run(
     solver = Solver(model, setup.dt, **setup.solver)
     try:
         state = model.state()
-        dtype = state.x.numpy().dtype
-        state.x.assign(x0.astype(dtype))
+        dtype = state.v.numpy().dtype
+        state.set_positions(x0)
         state.v.assign(v0.astype(dtype))
         per = max(1, setup.steps // setup.samples)
         step = 0
@@ -671,7 +652,7 @@ def _run(
             n = min(per, setup.steps - step)
             solver.advance(state, n)
             step += n
-            visit(step, state.x.numpy().astype(np.float64), state.v.numpy().astype(np.float64))
+            visit(step, state.positions(), state.v.numpy().astype(np.float64))
     finally:
         solver.close()
 
