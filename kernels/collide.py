@@ -6,21 +6,25 @@ bounds and frame, see ``StepFeatures.collisions``):
 1. a ``wp.Bvh`` over the objects' bounds, refitted once per substep, finds
    the objects whose bounds overlap (cost grows with the touching pairs, not
    with the square of the object count);
-2. :func:`collide_kernel`, one thread per object A: for each overlapping
-   object B, every vertex of A inside B's bounds is mapped into B's rest
-   frame, p_r = F_B⁻¹ (p - c_B) (F_B: B's linear goal map this substep, its
-   rotation with the fitted stretch), and looked up in the signed distance grid of
-   B's rest mesh (``kernels/sdf.py``). Closer than ``thickness`` (or inside),
-   vertex i of A and the rest vertex j of B nearest to the contact form a
-   pair: both are pushed apart along B's normal and their relative normal
-   velocity is reflected with the restitution (Coulomb friction on the
-   tangential part), weighted by inverse masses, so that the pair's momentum
-   is conserved. A first pass counts each vertex's pairs, and each pair is
-   scaled by 1 / max(count) of its vertices. Each pair's corrections go to
-   buffers of the launching thread, so CPU shards never write the same memory;
+2. :func:`object_velocity_kernel` writes each object's centre-of-mass
+   velocity, then :func:`collide_kernel`, one thread per object A: for each
+   overlapping object B, every vertex of A inside B's bounds is mapped into
+   B's rest frame, p_r = F_B⁻¹ (p - c_B) (F_B: B's linear goal map this
+   substep, its rotation with the fitted stretch), and looked up in the
+   signed distance grid of B's rest mesh (``kernels/sdf.py``). Closer than
+   ``thickness`` (or inside), vertex i of A and the rest vertex j of B
+   nearest to the contact form a pair: both are pushed apart (position form,
+   with sticking friction on the substep's relative tangential displacement,
+   no velocity from the push), the two objects' approach is stopped between
+   the objects as wholes, and the rest of the vertices' approach between the
+   two vertices. Each pair's corrections go to buffers of the launching
+   thread, so CPU shards never write the same memory;
 3. :func:`apply_kernel`, one thread per vertex: its corrections are
-   applied, then the ground and static colliders again (a collision push
-   must not end below the ground).
+   applied, then the ground and static colliders again.
+
+Steps 2-3 are relaxed (Jacobi) ``solver.CONTACT_ITERATIONS`` times per
+substep, each time with the objects' velocities taken afresh, so that a
+column of objects passes its weight down within a few substeps.
 
 B's shape is taken as its rest shape under its linear fit: its
 deformation beyond that (bending, local dents) is ignored, which is the
@@ -40,17 +44,32 @@ from .types import types_for
 def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     """Returns a narrow-phase kernel; launch with dim = objects of a shard.
 
-    Two passes find the same pairs: the ``counting`` one counts each vertex's
-    pairs n; the other moves each vertex by the mean of its pairs' pushes
-    (1 / n_i), and scales each pair's impulse by 1 / max(n_i, n_j) on both
-    of its vertices, so that every impulse stays equal and opposite
+    Two passes find the same pairs: the ``counting`` one (once per substep)
+    counts each vertex's and each object's pairs; the other (once per
+    relaxation iteration) writes each pair's corrections, scaled by
+    1 / max(n_i, n_j) on both of its vertices and 1 / max(n_A, n_B) on both
+    objects, so that every velocity change stays equal and opposite
     (momentum is kept exactly) and none is applied many times over.
 
-    A pair is active while closer than ``thickness`` (then pushed apart and,
-    moving in faster than the bounce speed, reflected with the restitution)
-    or, speculatively, while its approach speed would close the remaining
-    gap within the next substep (then only slowed to the speed that keeps
-    the gap): fast objects do not tunnel or sink deep before they meet.
+    A pair (vertex i of A, nearest rest vertex j of B) is active while i is
+    closer than ``thickness`` to B's surface:
+
+    - position (``dx``, vertex level, split by the vertices' inverse masses):
+      the gap is opened back to ``thickness`` along B's normal, and the
+      relative tangential displacement of the substep, h (v_i - v_j)_t, is
+      removed while it is within ``friction`` x the normal correction
+      (sticking, so a resting stack does not creep), else reduced by that
+      much (sliding). The push-out writes no velocity: recovering an overlap
+      must not become a bounce;
+    - object velocity (``object_dv``, split by the objects' masses): the
+      approach of the two objects' centres of mass along n is stopped (or,
+      faster than the bounce speed in the ``first`` iteration, reflected
+      with the restitution). A contact vertex alone is too light to carry
+      the objects above it: stopped only there, the next substep's fit
+      carries it back in, and a stack's faces dent and slip past each other;
+    - vertex velocity (``dv``): what is left of the vertices' approach
+      relative to their objects is stopped, and the friction's tangential
+      correction is also a velocity change (/ h).
     """
     st = types_for(storage)
     t = types_for(compute)
@@ -79,6 +98,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         object_offset: int,
         h: scalar,
         bounce_speed: scalar,
+        first: int,
         bvh: wp.uint64,
         # State in:
         x: wp.array(dtype=st.vec3),
@@ -87,12 +107,12 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         object_upper: wp.array(dtype=wp.vec3f),
         object_center: wp.array(dtype=st.vec3),
         object_frame: wp.array(dtype=st.mat33),
+        object_velocity: wp.array(dtype=vec3),
         shard: int,
         # Out (this shard's rows of the buffers; counts: read all rows):
         dx: wp.array2d(dtype=vec3),
         dv: wp.array2d(dtype=vec3),
         count: wp.array2d(dtype=scalar),
-        object_dx: wp.array2d(dtype=vec3),
         object_dv: wp.array2d(dtype=vec3),
         object_count: wp.array2d(dtype=scalar),
     ):
@@ -127,13 +147,8 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                             if glen > scalar(0.0):
                                 phi = phi * wp.length(grad) / glen
                             n = gw / wp.max(glen, scalar(1.0e-30))
-                            # Speculative: a pair also counts while its approach
-                            # speed would close the gap within the next substep.
-                            active = phi < thickness + h * wp.max(scalar(0.0), -wp.dot(vec3(v[i]), n))
-                            if glen > scalar(0.0) and (phi < thickness or active):
+                            if glen > scalar(0.0) and phi < thickness:
                                 j = b0 + grid_nearest[node]
-                                vrel = vec3(v[i]) - vec3(v[j])
-                                vn = wp.dot(vrel, n)
                                 wi = scalar(1.0) / scalar(vertex_mass[i])
                                 wj = scalar(1.0) / scalar(vertex_mass[j])
                                 if wp.static(pins):
@@ -142,11 +157,6 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     if vertex_pinned[j] != wp.uint8(0):
                                         wj = scalar(0.0)
                                 wsum = wi + wj
-                                gap = phi - thickness
-                                # Approach speed that keeps the gap >= 0 through the next substep.
-                                allowed = wp.max(scalar(0.0), gap) / h
-                                if phi >= thickness and vn >= -allowed:
-                                    wsum = scalar(0.0)  # separating or slow enough: nothing to do
                                 if wp.static(counting):
                                     if wsum > scalar(0.0):
                                         wp.atomic_add(count, shard, i, scalar(1.0))
@@ -155,64 +165,65 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                         wp.atomic_add(object_count, shard, b, scalar(1.0))
                                     wsum = scalar(0.0)
                                 if wsum > scalar(0.0):
-                                    wi = wi / wsum
-                                    wj = wj / wsum
                                     ni = scalar(0.0)
                                     nj = scalar(0.0)
                                     for k in range(wp.static(shards)):
                                         ni += count[k, i]
                                         nj += count[k, j]
-                                    ni = wp.max(ni, scalar(1.0))
-                                    nj = wp.max(nj, scalar(1.0))
-                                    na = scalar(0.0)
-                                    nb = scalar(0.0)
-                                    for k in range(wp.static(shards)):
-                                        na += object_count[k, a]
-                                        nb += object_count[k, b]
-                                    depth = wp.max(scalar(0.0), -gap)
-                                    dvn = scalar(0.0)
-                                    if vn < -allowed:
-                                        # Would close the gap within the substep: a
-                                        # bounce if fast, else stopped at the gap.
-                                        dvn = -allowed - vn
-                                        if -vn > bounce_speed:
-                                            dvn = -(scalar(1.0) + restitution) * vn
-                                    # Coulomb: the normal change (velocity and
-                                    # push-out) bounds the tangential one.
-                                    vt = vrel - vn * n
-                                    lt = wp.length(vt)
-                                    dvt = vec3(scalar(0.0))
+                                    share = scalar(1.0) / wp.max(scalar(1.0), wp.max(ni, nj))
+                                    wi = share * wi / wsum
+                                    wj = share * wj / wsum
+                                    depth = thickness - phi
+                                    vrel = vec3(v[i]) - vec3(v[j])
+                                    vn = wp.dot(vrel, n)
+                                    # Coulomb, position form: the normal correction
+                                    # bounds the tangential one.
+                                    dt = h * (vrel - vn * n)
+                                    lt = wp.length(dt)
+                                    corr_t = vec3(scalar(0.0))
                                     if lt > scalar(0.0):
-                                        dvt = -vt * wp.min(scalar(1.0), friction * (dvn + depth / h) / lt)
-                                    # The contact vertices are pushed apart (the
-                                    # mean of each vertex's pushes), and the two
-                                    # objects exchange the impulse and the push
-                                    # as wholes, weighted by the objects' masses:
-                                    # a vertex is too light to stop its object,
-                                    # and the next substep's fit would carry it
-                                    # back in. Each pair is scaled by 1/max of
-                                    # its objects' pair counts on both sides, so
-                                    # momentum is kept exactly.
-                                    dxp = depth * n + h * dvt
-                                    wp.atomic_add(dx, shard, i, (wi / ni) * dxp)
-                                    wp.atomic_add(dx, shard, j, -(wj / nj) * dxp)
-                                    ma = scalar(object_mass[a])
-                                    mb = scalar(object_mass[b])
-                                    wa = mb / (ma + mb)
-                                    wb = ma / (ma + mb)
-                                    share = scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb))
-                                    dvp = share * (dvn * n + dvt)
-                                    wp.atomic_add(object_dv, shard, a, wa * dvp)
-                                    wp.atomic_add(object_dv, shard, b, -wb * dvp)
-                                    wp.atomic_add(object_dx, shard, a, (wa * share) * dxp)
-                                    wp.atomic_add(object_dx, shard, b, -(wb * share) * dxp)
+                                        corr_t = -dt * wp.min(scalar(1.0), friction * depth / lt)
+                                    corr = depth * n + corr_t
+                                    # Velocity: the sliding is reduced as the positions
+                                    # are; the push-out itself writes none. The objects'
+                                    # approach (their centres' velocities) is stopped
+                                    # between the objects as wholes, what is left of the
+                                    # vertices' approach (at most what closed the gap)
+                                    # between the two vertices.
+                                    Vn = wp.dot(object_velocity[a] - object_velocity[b], n)
+                                    vn_own = vn - wp.min(scalar(0.0), Vn)
+                                    dvel = corr_t / h + wp.min(depth / h, wp.max(scalar(0.0), -vn_own)) * n
+                                    if Vn < scalar(0.0):
+                                        dVn = -Vn
+                                        if first != 0 and -Vn > bounce_speed:
+                                            dVn = -(scalar(1.0) + restitution) * Vn
+                                        na = scalar(0.0)
+                                        nb = scalar(0.0)
+                                        for k in range(wp.static(shards)):
+                                            na += object_count[k, a]
+                                            nb += object_count[k, b]
+                                        ma = scalar(object_mass[a])
+                                        mb = scalar(object_mass[b])
+                                        so = scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb))
+                                        dV = (dVn * so) * n
+                                        wp.atomic_add(object_dv, shard, a, (mb / (ma + mb)) * dV)
+                                        wp.atomic_add(object_dv, shard, b, -(ma / (ma + mb)) * dV)
+                                    wp.atomic_add(dx, shard, i, wi * corr)
+                                    wp.atomic_add(dx, shard, j, -wj * corr)
+                                    wp.atomic_add(dv, shard, i, wi * dvel)
+                                    wp.atomic_add(dv, shard, j, -wj * dvel)
 
     return collide_objects
 
 
 @functools.cache
 def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
-    """Returns the kernel applying the shards' contact buffers; launch with dim = vertices of a shard."""
+    """Returns the kernel applying the shards' contact buffers; launch with dim = vertices of a shard.
+
+    x += dx and v += dv + object_dv (the vertex's object), then the ground
+    and static colliders again (a push must not end below the ground).
+    ``last``: also clear the pair counts (the substep's last iteration).
+    """
     st = types_for(storage)
     t = types_for(compute)
     scalar = compute
@@ -232,12 +243,12 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         vertex_offset: int,
         h: scalar,
         bounce_speed: scalar,
+        last: int,
         vertex_object: wp.array(dtype=wp.int32),
         # Buffers of every shard, [shards, V] (read, then cleared) and [shards, O] (read):
         dx: wp.array2d(dtype=vec3),
         dv: wp.array2d(dtype=vec3),
         count: wp.array2d(dtype=scalar),
-        object_dx: wp.array2d(dtype=vec3),
         object_dv: wp.array2d(dtype=vec3),
         # State in/out:
         x: wp.array(dtype=st.vec3),
@@ -249,16 +260,15 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         sdv = vec3(scalar(0.0))
         n = scalar(0.0)
         for k in range(wp.static(shards)):
-            sdx += dx[k, i] + object_dx[k, o]
+            sdx += dx[k, i]
             sdv += dv[k, i] + object_dv[k, o]
             n += count[k, i]
         if n > scalar(0.0) or wp.length_sq(sdx) + wp.length_sq(sdv) > scalar(0.0):
             for k in range(wp.static(shards)):
                 dx[k, i] = vec3(scalar(0.0))
                 dv[k, i] = vec3(scalar(0.0))
-                count[k, i] = scalar(0.0)
-            # The pairs were scaled by their vertices' pair counts (see
-            # collide_kernel): the sums are about the means.
+                if last != 0:
+                    count[k, i] = scalar(0.0)
             xn = vec3(x[i]) + sdx
             vn = vec3(v[i]) + sdv
             if wp.static(ground):
@@ -271,3 +281,31 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
             v[i] = st.vec3(vn)
 
     return apply_contacts
+
+
+@functools.cache
+def object_velocity_kernel(storage, compute):
+    """Returns a kernel writing each object's centre-of-mass velocity; dim = objects of a shard."""
+    st = types_for(storage)
+    t = types_for(compute)
+    scalar = compute
+    vec3 = t.vec3
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def object_velocity(
+        object_vertex_start: wp.array(dtype=wp.int32),
+        vertex_mass: wp.array(dtype=st.scalar),
+        object_offset: int,
+        v: wp.array(dtype=st.vec3),
+        out: wp.array(dtype=vec3),
+    ):
+        o = wp.tid() + object_offset
+        m = scalar(0.0)
+        p = vec3(scalar(0.0))
+        for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
+            mi = scalar(vertex_mass[i])
+            m += mi
+            p += mi * vec3(v[i])
+        out[o] = p / m
+
+    return object_velocity

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .kernels.collide import apply_kernel, collide_kernel
+from .kernels.collide import apply_kernel, collide_kernel, object_velocity_kernel
 from .kernels.polar import POLAR_METHODS
 from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
 from .kernels.types import types_for
@@ -31,6 +31,10 @@ from .model import Model, State
 # goal map) is worth about this many vertices (measured: one float64-promoted
 # SVD ~ 1.5 µs against ~12 ns per vertex).
 _OBJECT_COST_IN_VERTICES = 100
+# Relaxation iterations of the object-object contacts per substep (Jacobi, see
+# kernels/collide.py). Measured: 2 keeps head-on spheres at 2 substeps within the
+# thickness; 3 or more push the nearest vertices of the other side deeper in.
+CONTACT_ITERATIONS = 2
 
 
 @dataclass
@@ -177,6 +181,7 @@ class Solver:
             wp.load_module(self._collide.module, device=self.device)
             wp.load_module(self._count.module, device=self.device)
             wp.load_module(self._apply.module, device=self.device)
+            wp.load_module(self._velocity.module, device=self.device)
 
     def _setup_contacts(self) -> None:
         """Object-object contact buffers, the broad-phase BVH and kernels (collisions only)."""
@@ -208,13 +213,14 @@ class Solver:
             self._contact_dx = wp.zeros((k, m.vertex_count), dtype=ct.vec3)
             self._contact_dv = wp.zeros((k, m.vertex_count), dtype=ct.vec3)
             self._contact_n = wp.zeros((k, m.vertex_count), dtype=self._compute)
-            self._object_dx = wp.zeros((k, m.object_count), dtype=ct.vec3)
             self._object_dv = wp.zeros((k, m.object_count), dtype=ct.vec3)
             self._object_n = wp.zeros((k, m.object_count), dtype=self._compute)
+            self._object_velocity = wp.zeros(m.object_count, dtype=ct.vec3)
             self._vertex_object = wp.array(
                 np.repeat(np.arange(m.object_count, dtype=np.int32), np.diff(starts)), dtype=wp.int32
             )
             self._contacts = m.collisions
+        self._velocity = object_velocity_kernel(m.scalar, self._compute)
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
         self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
         self._apply = apply_kernel(
@@ -249,56 +255,69 @@ class Solver:
             self._launches[key] = launches = [launches, state, contact]
         return launches[0]
 
-    def _contact_launches(self, state: State) -> tuple[list, list]:
-        """Recorded narrow-phase and apply launches of every shard, bound to ``state``."""
+    def _contact_launches(self, state: State) -> tuple[list, list, list]:
+        """Recorded launches of every shard, bound to ``state``.
+
+        Returns (object velocities, count pass, [(narrow phase, apply)] per relaxation iteration).
+        """
         m, s, c = self.model, self._compute, self._contacts
         lower, upper, center, frame = self._frame_out
         starts = m.host_object_vertex_start
-        count_pass, collide, apply = [], [], []
-        for k, (first, count) in enumerate(self.shards):
-            inputs = [
-                m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims, m.grid_offset,
-                m.grid_distance, m.grid_nearest, m.object_mass, m.vertex_mass, m.vertex_pinned,
-                s(c.thickness), s(c.restitution), s(c.friction),
-                first, s(self.dt), s(self.bounce_speed), self._bvh.id,
-                state.x, state.v, lower, upper, center, frame,
-                k, self._contact_dx, self._contact_dv, self._contact_n,
-                self._object_dx, self._object_dv, self._object_n,
-            ]  # fmt: skip
-            count_pass.append(
-                wp.launch(self._count, dim=count, inputs=inputs, device=self.device, record_cmd=True)
-            )
-            collide.append(
-                wp.launch(self._collide, dim=count, inputs=inputs, device=self.device, record_cmd=True)
-            )
-            v0, v1 = int(starts[first]), int(starts[first + count])
-            inputs = [
-                s(self._ground[0]), s(self._ground[1]), s(self._ground[2]), m.colliders,
-                v0, s(self.dt), s(self.bounce_speed), self._vertex_object,
-                self._contact_dx, self._contact_dv, self._contact_n, self._object_dx, self._object_dv,
-                state.x, state.v,
-            ]  # fmt: skip
-            apply.append(
-                wp.launch(self._apply, dim=v1 - v0, inputs=inputs, device=self.device, record_cmd=True)
-            )
-        return count_pass, collide, apply
+        velocity, count_pass, iterations = [], [], []
+        for it in range(CONTACT_ITERATIONS + 1):
+            collide, apply = [], []
+            for k, (first, count) in enumerate(self.shards):
+                inputs = [
+                    m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
+                    m.grid_offset, m.grid_distance, m.grid_nearest, m.object_mass, m.vertex_mass,
+                    m.vertex_pinned,
+                    s(c.thickness), s(c.restitution), s(c.friction),
+                    first, s(self.dt), s(self.bounce_speed), int(it == 1), self._bvh.id,
+                    state.x, state.v, lower, upper, center, frame, self._object_velocity,
+                    k, self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_n,
+                ]  # fmt: skip
+                if it == 0:
+                    vel = [m.object_vertex_start, m.vertex_mass, first, state.v, self._object_velocity]
+                    velocity.append(
+                        wp.launch(self._velocity, dim=count, inputs=vel, device=self.device, record_cmd=True)
+                    )
+                    count_pass.append(
+                        wp.launch(self._count, dim=count, inputs=inputs, device=self.device, record_cmd=True)
+                    )
+                    continue
+                collide.append(
+                    wp.launch(self._collide, dim=count, inputs=inputs, device=self.device, record_cmd=True)
+                )
+                v0, v1 = int(starts[first]), int(starts[first + count])
+                inputs = [
+                    s(self._ground[0]), s(self._ground[1]), s(self._ground[2]), m.colliders,
+                    v0, s(self.dt), s(self.bounce_speed), int(it == CONTACT_ITERATIONS), self._vertex_object,
+                    self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, state.x, state.v,
+                ]  # fmt: skip
+                apply.append(
+                    wp.launch(self._apply, dim=v1 - v0, inputs=inputs, device=self.device, record_cmd=True)
+                )
+            if it > 0:
+                iterations.append((collide, apply))
+        return velocity, count_pass, iterations
 
     def _substep_with_contacts(self, state: State) -> None:
         steps = self._shard_launches(state)
         key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
-        count_pass, collide, apply = self._launches[key][2]
+        velocity, count_pass, iterations = self._launches[key][2]
         run = self._run_shards
         t0 = time.perf_counter()
         run(lambda launch: launch.launch(), steps)
         t1 = time.perf_counter()
         self._bvh.refit()
-        # Per-object sums are small: cleared here, not per vertex.
-        self._object_dx.zero_()
-        self._object_dv.zero_()
         self._object_n.zero_()
         run(lambda launch: launch.launch(), count_pass)
-        run(lambda launch: launch.launch(), collide)
-        run(lambda launch: launch.launch(), apply)
+        for collide, apply in iterations:
+            # The objects' velocities afresh: the last iteration's exchange moved them.
+            run(lambda launch: launch.launch(), velocity)
+            run(lambda launch: launch.launch(), collide)
+            run(lambda launch: launch.launch(), apply)
+            self._object_dv.zero_()
         t2 = time.perf_counter()
         self.phase_seconds["step"] += t1 - t0
         self.phase_seconds["contacts"] += t2 - t1

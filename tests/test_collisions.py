@@ -49,7 +49,7 @@ def test_head_on_spheres_do_not_interpenetrate_and_keep_momentum(substeps):
     pa, pb = (m[sa] @ v[sa])[0], (m[sb] @ v[sb])[0]
     assert worst <= THICKNESS, worst
     # They bounced back (restitution 1): measured 9.5 of 10 kg m/s at 8
-    # substeps, 6.6 at 2; the rest of the energy stays in the wobble.
+    # substeps, 7.6 at 2; the rest of the energy stays in the wobble.
     assert pa < -5.0 and pb > 5.0, (pa, pb)
     assert abs(pa + pb) <= 0.01 * 10.0, (pa, pb)  # momentum along the line of centres
 
@@ -96,9 +96,10 @@ def test_pile_stays_apart_at_every_frame():
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known: a stack of 5 soft boxes creeps sideways and leans (measured 4.9 cm in the third second "
-    "at 16 substeps, 41 cm at 2): contact normals near the boxes' edges come from the rest-shape distance "
-    "grid and push sideways; issue 5 stays open for it",
+    reason="known: a stack of 5 soft boxes does not come fully to rest. At 16 substeps it no longer creeps "
+    "(0.3 mm in the third second, was 4.9 cm) but the face-centre contact vertices of the lower boxes "
+    "chatter at ~0.2 m/s; at 2 substeps it creeps 2.5 cm (was 41 cm) and the boxes' rims slip past each "
+    "other by ~4 cm (vertex-only contact on a 3x3-vertex face); issue 5 stays open for it",
 )
 @pytest.mark.parametrize("substeps", [2, 16])
 def test_stack_of_boxes_comes_to_rest(substeps):
