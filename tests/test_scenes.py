@@ -27,6 +27,7 @@ FRAMES = {
     "bar_clusters": 8,
     "plastic_drop": 8,
     "pile": 3,
+    "stack": 8,
 }
 
 
