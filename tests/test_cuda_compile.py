@@ -14,7 +14,7 @@ from multiprocessing import get_context
 
 import warp as wp
 
-from shapematch_warp.kernels.collide import apply_kernel, collide_kernel
+from shapematch_warp.kernels.collide import apply_kernel, collide_kernel, object_velocity_kernel
 from shapematch_warp.kernels.shape_match import (
     FEATURE_FLAGS,
     all_step_features,
@@ -44,6 +44,8 @@ def _compile_chunk(jobs) -> list[str]:
             kernel = collide_kernel(scalar, wp.float64, bool(index), bool(index), 2)
         elif kind == "apply":
             kernel = apply_kernel(scalar, wp.float64, 2, bool(index), bool(index))
+        elif kind == "velocity":
+            kernel = object_velocity_kernel(scalar, wp.float64)
         else:
             kernel = step_kernel(scalar, variants[index])
         paths = wp.compile_aot_module(kernel.module, arch=ARCHS, module_dir=_aot_dir())
@@ -62,6 +64,7 @@ def test_every_kernel_variant_compiles_for_cuda():
             assert any(getattr(f, a) and getattr(f, b) for f in variants), (a, b)
     jobs = [("step", p, i) for p in PRECISIONS for i in range(len(variants))]
     jobs += [(kind, p, on) for kind in ("stream", "collide", "apply") for p in PRECISIONS for on in (0, 1)]
+    jobs += [("velocity", p, 0) for p in PRECISIONS]
     workers = max(1, min(os.cpu_count() or 1, 4))
     chunks = [jobs[k::workers] for k in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
