@@ -13,7 +13,8 @@ bounds and frame, see ``StepFeatures.collisions``):
    substep, its rotation with the fitted stretch), and looked up in the
    signed distance grid of B's rest mesh (``kernels/sdf.py``). Closer than
    ``thickness`` (or inside), vertex i of A and the rest vertex j of B
-   nearest to the contact form a pair: both are pushed apart (position form,
+   nearest to the contact form a pair (found up to :data:`REACH` x
+   ``thickness``, where only the approach is stopped): both are pushed apart (position form,
    with sticking friction on the substep's relative tangential displacement,
    no velocity from the push), the two objects' approach is stopped between
    the objects as wholes, and the rest of the vertices' approach between the
@@ -38,6 +39,13 @@ import warp as wp
 from .contact import collider_struct, ground_response_func, static_contacts_func, store_above_func
 from .sdf import sdf_funcs
 from .types import types_for
+
+# Pairs are found up to REACH x thickness. Beyond the thickness nothing is
+# pushed: only the approach that would cross it within the substep is stopped.
+# Measured (stack of 5 boxes, 16 substeps): a pair pushed out to exactly the
+# thickness dropped out of the contact every other substep, and the shape
+# match pulled its vertices back in at ~0.2 m/s unstopped (the chatter).
+REACH = 1.5
 
 
 @functools.cache
@@ -68,8 +76,14 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       the objects above it: stopped only there, the next substep's fit
       carries it back in, and a stack's faces dent and slip past each other;
     - vertex velocity (``dv``): what is left of the vertices' approach
-      relative to their objects is stopped, and the friction's tangential
-      correction is also a velocity change (/ h).
+      relative to their objects is stopped (all of it: capped at what had
+      closed the gap, a resting pair kept part of the shape match's pull back
+      in, and chattered), and the
+      friction's tangential correction is also a velocity change (/ h).
+
+    Between ``thickness`` and the reach, a pair has no push and no friction;
+    its approach (objects' and vertices') is stopped down to what would just
+    close the gap to ``thickness`` within the substep.
     """
     st = types_for(storage)
     local = storage == wp.float32  # positions relative to each object's origin (State.origin)
@@ -121,13 +135,14 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         a = wp.tid() + object_offset
         a0 = object_vertex_start[a]
         a1 = object_vertex_start[a + 1]
-        pad = wp.vec3f(wp.float32(thickness))
+        reach = thickness * scalar(REACH)
+        pad = wp.vec3f(wp.float32(reach))
         query = wp.bvh_query_aabb(bvh, object_lower[a] - pad, object_upper[a] + pad)
         b = int(0)
         while wp.bvh_query_next(query, b):
             if b != a:
-                lo = vec3(object_lower[b]) - vec3(thickness)
-                hi = vec3(object_upper[b]) + vec3(thickness)
+                lo = vec3(object_lower[b]) - vec3(reach)
+                hi = vec3(object_upper[b]) + vec3(reach)
                 # Positions relative to b's centre, from each object's origin.
                 c = vec3(object_center[b])
                 oa = vec3(scalar(0.0))
@@ -154,7 +169,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                             if glen > scalar(0.0):
                                 phi = phi * wp.length(grad) / glen
                             n = gw / wp.max(glen, scalar(1.0e-30))
-                            if glen > scalar(0.0) and phi < thickness:
+                            if glen > scalar(0.0) and phi < reach:
                                 j = b0 + grid_nearest[node]
                                 wi = scalar(1.0) / scalar(vertex_mass[i])
                                 wj = scalar(1.0) / scalar(vertex_mass[j])
@@ -180,7 +195,11 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     share = scalar(1.0) / wp.max(scalar(1.0), wp.max(ni, nj))
                                     wi = share * wi / wsum
                                     wj = share * wj / wsum
-                                    depth = thickness - phi
+                                    # Beyond the thickness (up to the reach), no push:
+                                    # only the approach that would cross the thickness
+                                    # within this substep is stopped.
+                                    depth = wp.max(scalar(0.0), thickness - phi)
+                                    gap = wp.max(scalar(0.0), phi - thickness) / h
                                     vrel = vec3(v[i]) - vec3(v[j])
                                     vn = wp.dot(vrel, n)
                                     # Coulomb, position form: the normal correction
@@ -195,13 +214,14 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     # are; the push-out itself writes none. The objects'
                                     # approach (their centres' velocities) is stopped
                                     # between the objects as wholes, what is left of the
-                                    # vertices' approach (at most what closed the gap)
-                                    # between the two vertices.
+                                    # vertices' approach between the two vertices (all of
+                                    # it, or beyond the thickness all that would cross it).
                                     Vn = wp.dot(object_velocity[a] - object_velocity[b], n)
-                                    vn_own = vn - wp.min(scalar(0.0), Vn)
-                                    dvel = corr_t / h + wp.min(depth / h, wp.max(scalar(0.0), -vn_own)) * n
-                                    if Vn < scalar(0.0):
-                                        dVn = -Vn
+                                    Vn_stop = wp.min(scalar(0.0), Vn + gap)
+                                    vn_own = vn - Vn_stop
+                                    dvel = corr_t / h + wp.max(scalar(0.0), -vn_own - gap) * n
+                                    if Vn_stop < scalar(0.0):
+                                        dVn = -Vn_stop
                                         if first != 0 and -Vn > bounce_speed:
                                             dVn = -(scalar(1.0) + restitution) * Vn
                                         na = scalar(0.0)

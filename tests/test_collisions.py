@@ -94,14 +94,22 @@ def test_pile_stays_apart_at_every_frame():
     assert np.abs(x[:, :2]).max() < 3.0 + THICKNESS
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known: a stack of 5 soft boxes does not come fully to rest. At 16 substeps it no longer creeps "
-    "(0.3 mm in the third second, was 4.9 cm) but the face-centre contact vertices of the lower boxes "
-    "chatter at ~0.2 m/s; at 2 substeps it creeps 2.5 cm (was 41 cm) and the boxes' rims slip past each "
-    "other by ~4 cm (vertex-only contact on a 3x3-vertex face); issue 5 stays open for it",
+@pytest.mark.parametrize(
+    "substeps",
+    [
+        pytest.param(
+            2,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="known: at 16 substeps the stack comes to rest, at 2 it creeps ~2 cm in the third "
+                "second (vmax 0.09), and the boxes' rims slip ~9 cm past each other (a rim vertex below the "
+                "other box's rim sees that box's side normal and is pushed sideways, never up); issue 5 "
+                "stays open for it",
+            ),
+        ),
+        16,
+    ],
 )
-@pytest.mark.parametrize("substeps", [2, 16])
 def test_stack_of_boxes_comes_to_rest(substeps):
     box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
     b = ModelBuilder()
