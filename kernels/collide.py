@@ -14,7 +14,9 @@ bounds and frame, see ``StepFeatures.collisions``):
    signed distance grid of B's rest mesh (``kernels/sdf.py``). Closer than
    ``thickness`` (or inside), vertex i of A and the rest vertex j of B
    nearest to the contact form a pair (found up to :data:`REACH` x
-   ``thickness``, where only the approach is stopped): both are pushed apart (position form,
+   ``thickness``, where only the approach is stopped): both are pushed apart
+   along the pair normal (B's normal blended with A's own, see
+   :func:`collide_kernel`; position form,
    with sticking friction on the substep's relative tangential displacement,
    no velocity from the push), the two objects' approach is stopped between
    the objects as wholes, and the rest of the vertices' approach between the
@@ -46,6 +48,10 @@ from .types import types_for
 # thickness dropped out of the contact every other substep, and the shape
 # match pulled its vertices back in at ~0.2 m/s unstopped (the chatter).
 REACH = 1.5
+# Weight of A's own normal at vertex i in the pair normal, n ∝ n_B(i) - w n_A(i)
+# (see collide_kernel). Measured on the stack at 2 substeps: 0 lets the rims slip
+# 9 cm past each other; 1 makes an offset box lean further (creep 26 mm); 0.6: 14 mm.
+TWO_SIDED = 0.6
 
 
 @functools.cache
@@ -62,8 +68,14 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     A pair (vertex i of A, nearest rest vertex j of B) is active while i is
     closer than ``thickness`` to B's surface:
 
+    - normal: B's normal at i blended with the opposite of A's own rest
+      normal at i (weight :data:`TWO_SIDED`). Where a rim meets a rim (a
+      stack of boxes), B's normal there points sideways and the rims slip
+      past each other; A's own normal at its rim points the other way
+      sideways, and the blend points up. Where the surfaces are smooth the
+      two agree;
     - position (``dx``, vertex level, split by the vertices' inverse masses):
-      the gap is opened back to ``thickness`` along B's normal, and the
+      the gap is opened back to ``thickness`` along the normal, and the
       relative tangential displacement of the substep, h (v_i - v_j)_t, is
       removed while it is within ``friction`` x the normal correction
       (sticking, so a resting stack does not creep), else reduced by that
@@ -106,6 +118,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         object_mass: wp.array(dtype=st.scalar),
         vertex_mass: wp.array(dtype=st.scalar),
         vertex_pinned: wp.array(dtype=wp.uint8),
+        vertex_rest: wp.array(dtype=st.vec3),
         thickness: scalar,
         restitution: scalar,
         friction: scalar,
@@ -138,6 +151,8 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         reach = thickness * scalar(REACH)
         pad = wp.vec3f(wp.float32(reach))
         query = wp.bvh_query_aabb(bvh, object_lower[a] - pad, object_upper[a] + pad)
+        ga = object_grid[a]
+        Fa_inv_t = wp.transpose(wp.inverse(mat33(object_frame[a])))
         b = int(0)
         while wp.bvh_query_next(query, b):
             if b != a:
@@ -187,6 +202,22 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                         wp.atomic_add(object_count, shard, b, scalar(1.0))
                                     wsum = scalar(0.0)
                                 if wsum > scalar(0.0):
+                                    # Two-sided normal: B's normal at i and the opposite of
+                                    # A's own (rest) normal at i. Where two rims or edges
+                                    # meet, each side's normal alone points sideways (and
+                                    # the rims slip past each other); their blend does not.
+                                    if wp.static(TWO_SIDED > 0.0):
+                                        _phia, grada, _nodea = sample(
+                                            grid_distance, grid_offset[ga], vec3(grid_origin[ga]),
+                                            scalar(grid_cell[ga]), grid_dims[ga], vec3(vertex_rest[i]),
+                                        )  # fmt: skip
+                                        own = Fa_inv_t * grada
+                                        la = wp.length(own)
+                                        if la > scalar(0.0):
+                                            m2 = n - scalar(TWO_SIDED) * own / la
+                                            lm = wp.length(m2)
+                                            if lm > scalar(1.0e-6):
+                                                n = m2 / lm
                                     ni = scalar(0.0)
                                     nj = scalar(0.0)
                                     for k in range(wp.static(shards)):

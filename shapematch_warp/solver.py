@@ -32,8 +32,9 @@ from .model import Model, State
 # SVD ~ 1.5 µs against ~12 ns per vertex).
 _OBJECT_COST_IN_VERTICES = 100
 # Relaxation iterations of the object-object contacts per substep (Jacobi, see
-# kernels/collide.py). Measured: 2 keeps head-on spheres at 2 substeps within the
-# thickness; 3 or more push the nearest vertices of the other side deeper in.
+# kernels/collide.py). Measured with the contact reach and the two-sided normal:
+# head-on spheres pass at 2-4; 3 and 4 bring the 16-substep stack's vmax from 0.040
+# to 0.024 / 0.013 m/s but cost one narrow-phase pass each, and 2 already passes.
 CONTACT_ITERATIONS = 2
 
 
@@ -271,7 +272,7 @@ class Solver:
                 inputs = [
                     m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
                     m.grid_offset, m.grid_distance, m.grid_nearest, m.object_mass, m.vertex_mass,
-                    m.vertex_pinned,
+                    m.vertex_pinned, m.vertex_rest,
                     s(c.thickness), s(c.restitution), s(c.friction),
                     first, s(self.dt), s(self.bounce_speed), int(it == 1), self._bvh.id,
                     state.x, state.v, state.origin, lower, upper, center, frame, self._object_velocity,

@@ -101,10 +101,10 @@ def test_pile_stays_apart_at_every_frame():
             2,
             marks=pytest.mark.xfail(
                 strict=True,
-                reason="known: at 16 substeps the stack comes to rest, at 2 it creeps ~2 cm in the third "
-                "second (vmax 0.09), and the boxes' rims slip ~9 cm past each other (a rim vertex below the "
-                "other box's rim sees that box's side normal and is pushed sideways, never up); issue 5 "
-                "stays open for it",
+                reason="known: at 2 substeps the stack stays a stack (no rim slip, no penetration) but it "
+                "leans and creeps ~1.4 cm in the third second, and the lower boxes end each substep with "
+                "~0.04 m/s of the substep's gravity not yet taken out (vmax 0.07): the ground holds only "
+                "the bottom vertices, the rest follow a substep later; issue 5 stays open for it",
             ),
         ),
         16,
