@@ -55,6 +55,20 @@ TWO_SIDED = 0.6
 
 
 @functools.cache
+def pair_count_func(compute, shards: int):
+    """Returns ``pair_count(object_count, o) -> scalar``: object o's pairs this substep, all shards."""
+
+    @wp.func
+    def pair_count(object_count: wp.array2d(dtype=compute), o: int) -> compute:
+        n = compute(0.0)
+        for k in range(wp.static(shards)):
+            n += object_count[k, o]
+        return n
+
+    return pair_count
+
+
+@functools.cache
 def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     """Returns a narrow-phase kernel; launch with dim = objects of a shard.
 
@@ -103,6 +117,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     scalar = compute
     vec3, mat33 = t.vec3, t.mat33
     sample = sdf_funcs(scalar)
+    pair_count = pair_count_func(compute, shards)
 
     @wp.kernel(enable_backward=False, module="unique")
     def collide_objects(
@@ -148,6 +163,12 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         a = wp.tid() + object_offset
         a0 = object_vertex_start[a]
         a1 = object_vertex_start[a + 1]
+        if wp.static(not counting):
+            # Only the pairs of objects the count pass found are corrected (a
+            # pair that appears within the relaxation waits for the next
+            # substep), so the other stages may skip every untouched object.
+            if pair_count(object_count, a) == scalar(0.0):
+                return
         reach = thickness * scalar(REACH)
         pad = wp.vec3f(wp.float32(reach))
         query = wp.bvh_query_aabb(bvh, object_lower[a] - pad, object_upper[a] + pad)
@@ -155,7 +176,10 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         Fa_inv_t = wp.transpose(wp.inverse(mat33(object_frame[a])))
         b = int(0)
         while wp.bvh_query_next(query, b):
-            if b != a:
+            touched = True
+            if wp.static(not counting):
+                touched = pair_count(object_count, b) > scalar(0.0)
+            if b != a and touched:
                 lo = vec3(object_lower[b]) - vec3(reach)
                 hi = vec3(object_upper[b]) + vec3(reach)
                 # Positions relative to b's centre, from each object's origin.
@@ -287,6 +311,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
     t = types_for(compute)
     scalar = compute
     vec3 = t.vec3
+    pair_count = pair_count_func(compute, shards)
     ground_response = ground_response_func(scalar)
     static_contacts = static_contacts_func(scalar, storage)
     store_above = store_above_func(scalar, storage)
@@ -310,6 +335,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         dv: wp.array2d(dtype=vec3),
         count: wp.array2d(dtype=scalar),
         object_dv: wp.array2d(dtype=vec3),
+        object_count: wp.array2d(dtype=scalar),
         # State in/out:
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
@@ -317,6 +343,8 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
     ):
         i = wp.tid() + vertex_offset
         o = vertex_object[i]
+        if pair_count(object_count, o) == scalar(0.0):
+            return  # an object without pairs this substep has nothing to apply
         sdx = vec3(scalar(0.0))
         sdv = vec3(scalar(0.0))
         n = scalar(0.0)
@@ -357,22 +385,29 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
 
 
 @functools.cache
-def object_velocity_kernel(storage, compute):
-    """Returns a kernel writing each object's centre-of-mass velocity; dim = objects of a shard."""
+def object_velocity_kernel(storage, compute, shards: int):
+    """Returns a kernel writing each object's centre-of-mass velocity; dim = objects of a shard.
+
+    Only objects with pairs this substep (``object_count``) are visited.
+    """
     st = types_for(storage)
     t = types_for(compute)
     scalar = compute
     vec3 = t.vec3
+    pair_count = pair_count_func(compute, shards)
 
     @wp.kernel(enable_backward=False, module="unique")
     def object_velocity(
         object_vertex_start: wp.array(dtype=wp.int32),
         vertex_mass: wp.array(dtype=st.scalar),
         object_offset: int,
+        object_count: wp.array2d(dtype=scalar),
         v: wp.array(dtype=st.vec3),
         out: wp.array(dtype=vec3),
     ):
         o = wp.tid() + object_offset
+        if pair_count(object_count, o) == scalar(0.0):
+            return
         m = scalar(0.0)
         p = vec3(scalar(0.0))
         for i in range(object_vertex_start[o], object_vertex_start[o + 1]):

@@ -221,7 +221,7 @@ class Solver:
                 np.repeat(np.arange(m.object_count, dtype=np.int32), np.diff(starts)), dtype=wp.int32
             )
             self._contacts = m.collisions
-        self._velocity = object_velocity_kernel(m.scalar, self._compute)
+        self._velocity = object_velocity_kernel(m.scalar, self._compute, len(self.shards))
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
         self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
         self._apply = apply_kernel(
@@ -279,7 +279,10 @@ class Solver:
                     k, self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_n,
                 ]  # fmt: skip
                 if it == 0:
-                    vel = [m.object_vertex_start, m.vertex_mass, first, state.v, self._object_velocity]
+                    vel = [
+                        m.object_vertex_start, m.vertex_mass, first, self._object_n, state.v,
+                        self._object_velocity,
+                    ]  # fmt: skip
                     velocity.append(
                         wp.launch(self._velocity, dim=count, inputs=vel, device=self.device, record_cmd=True)
                     )
@@ -294,8 +297,8 @@ class Solver:
                 inputs = [
                     s(self._ground[0]), s(self._ground[1]), s(self._ground[2]), m.colliders,
                     v0, s(self.dt), s(self.bounce_speed), int(it == CONTACT_ITERATIONS), self._vertex_object,
-                    self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, state.x, state.v,
-                    state.origin,
+                    self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_n,
+                    state.x, state.v, state.origin,
                 ]  # fmt: skip
                 apply.append(
                     wp.launch(self._apply, dim=v1 - v0, inputs=inputs, device=self.device, record_cmd=True)

@@ -45,7 +45,7 @@ def _compile_chunk(jobs) -> list[str]:
         elif kind == "apply":
             kernel = apply_kernel(scalar, wp.float64, 2, bool(index), bool(index))
         elif kind == "velocity":
-            kernel = object_velocity_kernel(scalar, wp.float64)
+            kernel = object_velocity_kernel(scalar, wp.float64, 2)
         else:
             kernel = step_kernel(scalar, variants[index])
         paths = wp.compile_aot_module(kernel.module, arch=ARCHS, module_dir=_aot_dir())
