@@ -135,3 +135,67 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     assert all(b > a + 0.3 for a, b in itertools.pairwise(tops)), tops
     for a in range(4):
         assert penetration_depths(x2[slices[a + 1]], x2[slices[a]], box.faces).max() <= THICKNESS
+
+
+@pytest.mark.parametrize(
+    "substeps",
+    [
+        pytest.param(
+            2,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="known: the pile stays apart and inside its box, but its vertices jitter (vmax 0.49 "
+                "m/s; the spheres' centres move at most 0.05 m/s) and it creeps 45 mm in the third second; "
+                "issue 5 stays open for it",
+            ),
+        ),
+        pytest.param(
+            16,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="known: the pile stays apart and inside its box, but its vertices jitter (vmax 0.14 "
+                "m/s; the spheres' centres move at most 0.006 m/s) and it creeps 15 mm in the third "
+                "second; issue 5 stays open for it",
+            ),
+        ),
+    ],
+)
+def test_pile_of_spheres_comes_to_rest(substeps):
+    # 16 soft spheres in two and a half layers, dropped into a 1 m x 1 m box
+    # of four static walls on the ground.
+    ball = make_primitive("icosphere", subdivisions=1, radius=0.15)
+    b = ModelBuilder()
+    b.set_ground(0.0, 0.0, 0.6)
+    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
+    for axis in (0, 1):
+        for sign in (-1.0, 1.0):
+            center, half = [0.0, 0.0, 0.5], [0.5, 0.5, 0.5]
+            center[axis], half[axis] = 0.6 * sign, 0.1
+            b.add_box_collider(center, half, restitution=0.0, friction=0.6)
+    rng = np.random.default_rng(1)
+    positions = []
+    for layer, (n, offset) in enumerate([(3, 0.0), (2, 0.16), (3, 0.0), (2, 0.16)]):
+        for i, j in itertools.product(range(n), range(n)):
+            jitter = rng.uniform(-0.02, 0.02, 2)
+            positions.append((-0.33 + offset + 0.33 * i + jitter[0], -0.33 + offset + 0.33 * j + jitter[1],
+                              0.17 + 0.32 * layer))  # fmt: skip
+    soft = Material(model="quadratic", stiffness=3e4, beta=0.3, damping=3.0)
+    for p in positions[:16]:
+        b.add_object(ball.vertices, ball.faces, soft, position=p)
+    model = b.finalize("cpu")
+    state = model.state()
+    solver = Solver(model, 1.0 / (60 * substeps), threads=1)
+    solver.advance(state, 120 * substeps)  # 2 s to settle
+    x1 = state.positions()
+    solver.advance(state, 60 * substeps)  # 1 s more
+    x2 = state.positions()
+    v = state.v.numpy().astype(np.float64)
+    slices = _slices(model)
+    # Apart, on the ground and inside the box.
+    for a, b_ in itertools.permutations(range(len(slices)), 2):
+        assert penetration_depths(x2[slices[a]], x2[slices[b_]], ball.faces).max() <= THICKNESS
+    assert x2[:, 2].min() > -THICKNESS
+    assert np.abs(x2[:, :2]).max() < 0.5 + THICKNESS
+    # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
+    assert np.abs(x2 - x1).max() < 5e-3, np.abs(x2 - x1).max()
+    assert np.abs(v).max() < 0.05, np.abs(v).max()
