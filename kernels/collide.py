@@ -300,7 +300,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
 
 @functools.cache
 def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
-    """Returns the kernel applying the shards' contact buffers; launch with dim = vertices of a shard.
+    """Returns the kernel applying the shards' contact buffers; launch with dim = objects of a shard.
 
     x += dx and v += dv + object_dv (the vertex's object), then the ground
     and static colliders again (a push must not end below the ground).
@@ -325,11 +325,11 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         ground_friction: scalar,
         static_colliders: Colliders,
         # Step:
-        vertex_offset: int,
+        object_offset: int,
         h: scalar,
         bounce_speed: scalar,
         last: int,
-        vertex_object: wp.array(dtype=wp.int32),
+        object_vertex_start: wp.array(dtype=wp.int32),
         # Buffers of every shard, [shards, V] (read, then cleared) and [shards, O] (read):
         dx: wp.array2d(dtype=vec3),
         dv: wp.array2d(dtype=vec3),
@@ -341,45 +341,48 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         v: wp.array(dtype=st.vec3),
         origin: wp.array(dtype=wp.vec3d),
     ):
-        i = wp.tid() + vertex_offset
-        o = vertex_object[i]
+        # One thread per object: an object without pairs this substep has
+        # nothing to apply and returns at once (per vertex, even that test
+        # cost as much as the step kernel on 642 000 vertices).
+        o = wp.tid() + object_offset
         if pair_count(object_count, o) == scalar(0.0):
-            return  # an object without pairs this substep has nothing to apply
-        sdx = vec3(scalar(0.0))
-        sdv = vec3(scalar(0.0))
-        n = scalar(0.0)
-        for k in range(wp.static(shards)):
-            sdx += dx[k, i]
-            sdv += dv[k, i] + object_dv[k, o]
-            n += count[k, i]
-        if n > scalar(0.0) or wp.length_sq(sdx) + wp.length_sq(sdv) > scalar(0.0):
+            return
+        for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
+            sdx = vec3(scalar(0.0))
+            sdv = vec3(scalar(0.0))
+            n = scalar(0.0)
             for k in range(wp.static(shards)):
-                dx[k, i] = vec3(scalar(0.0))
-                dv[k, i] = vec3(scalar(0.0))
-                if last != 0:
-                    count[k, i] = scalar(0.0)
-            xn = vec3(x[i]) + sdx
-            vn = vec3(v[i]) + sdv
-            # Static contacts in world coordinates (see the step kernel).
-            xw = xn
-            if wp.static(local):
-                xw = xn + vec3(origin[o])
-            xo = xw
-            if wp.static(ground):
-                xo, vn = ground_response(
-                    xo, vn, ground_height, ground_restitution, ground_friction, bounce_speed, h
-                )
-            if wp.static(colliders):
-                xo, vn = static_contacts(xo, vn, static_colliders, bounce_speed, h)
-            if wp.static(local):
-                xn = xn + (xo - xw)
-            else:
-                xn = xo
-            if wp.static(local and ground):
-                x[i] = store_above(xn, vec3(origin[o]), ground_height)
-            else:
-                x[i] = st.vec3(xn)
-            v[i] = st.vec3(vn)
+                sdx += dx[k, i]
+                sdv += dv[k, i] + object_dv[k, o]
+                n += count[k, i]
+            if n > scalar(0.0) or wp.length_sq(sdx) + wp.length_sq(sdv) > scalar(0.0):
+                for k in range(wp.static(shards)):
+                    dx[k, i] = vec3(scalar(0.0))
+                    dv[k, i] = vec3(scalar(0.0))
+                    if last != 0:
+                        count[k, i] = scalar(0.0)
+                xn = vec3(x[i]) + sdx
+                vn = vec3(v[i]) + sdv
+                # Static contacts in world coordinates (see the step kernel).
+                xw = xn
+                if wp.static(local):
+                    xw = xn + vec3(origin[o])
+                xo = xw
+                if wp.static(ground):
+                    xo, vn = ground_response(
+                        xo, vn, ground_height, ground_restitution, ground_friction, bounce_speed, h
+                    )
+                if wp.static(colliders):
+                    xo, vn = static_contacts(xo, vn, static_colliders, bounce_speed, h)
+                if wp.static(local):
+                    xn = xn + (xo - xw)
+                else:
+                    xn = xo
+                if wp.static(local and ground):
+                    x[i] = store_above(xn, vec3(origin[o]), ground_height)
+                else:
+                    x[i] = st.vec3(xn)
+                v[i] = st.vec3(vn)
 
     return apply_contacts
 

@@ -217,9 +217,6 @@ class Solver:
             self._object_dv = wp.zeros((k, m.object_count), dtype=ct.vec3)
             self._object_n = wp.zeros((k, m.object_count), dtype=self._compute)
             self._object_velocity = wp.zeros(m.object_count, dtype=ct.vec3)
-            self._vertex_object = wp.array(
-                np.repeat(np.arange(m.object_count, dtype=np.int32), np.diff(starts)), dtype=wp.int32
-            )
             self._contacts = m.collisions
         self._velocity = object_velocity_kernel(m.scalar, self._compute, len(self.shards))
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
@@ -264,7 +261,6 @@ class Solver:
         """
         m, s, c = self.model, self._compute, self._contacts
         lower, upper, center, frame = self._frame_out
-        starts = m.host_object_vertex_start
         velocity, count_pass, iterations = [], [], []
         for it in range(CONTACT_ITERATIONS + 1):
             collide, apply = [], []
@@ -293,15 +289,15 @@ class Solver:
                 collide.append(
                     wp.launch(self._collide, dim=count, inputs=inputs, device=self.device, record_cmd=True)
                 )
-                v0, v1 = int(starts[first]), int(starts[first + count])
                 inputs = [
                     s(self._ground[0]), s(self._ground[1]), s(self._ground[2]), m.colliders,
-                    v0, s(self.dt), s(self.bounce_speed), int(it == CONTACT_ITERATIONS), self._vertex_object,
+                    first, s(self.dt), s(self.bounce_speed), int(it == CONTACT_ITERATIONS),
+                    m.object_vertex_start,
                     self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_n,
                     state.x, state.v, state.origin,
                 ]  # fmt: skip
                 apply.append(
-                    wp.launch(self._apply, dim=v1 - v0, inputs=inputs, device=self.device, record_cmd=True)
+                    wp.launch(self._apply, dim=count, inputs=inputs, device=self.device, record_cmd=True)
                 )
             if it > 0:
                 iterations.append((collide, apply))
