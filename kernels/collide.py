@@ -378,9 +378,12 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
                     xn = xn + (xo - xw)
                 else:
                     xn = xo
+                stored = False
                 if wp.static(local and ground):
-                    x[i] = store_above(xn, vec3(origin[o]), ground_height)
-                else:
+                    if xn[2] + scalar(origin[o][2]) <= ground_height + wp.abs(xn[2]) * scalar(2.4e-7):
+                        x[i] = store_above(xn, vec3(origin[o]), ground_height)
+                        stored = True
+                if not stored:
                     x[i] = st.vec3(xn)
                 v[i] = st.vec3(vn)
 

@@ -387,9 +387,14 @@ def step_kernel(scalar, features: StepFeatures):
                 xn = xn + (xo - xw)
             else:
                 xn = xo
+        stored = False
         if wp.static(local and f.ground):
-            x[i] = store_above(xn, org, ground_height)
-        else:
+            # Within float32 rounding of the plane (half an ulp of the offset is
+            # < 6e-8 |z|): store so that the world position stays on or above it.
+            if xn[2] + org[2] <= ground_height + wp.abs(xn[2]) * scalar(2.4e-7):
+                x[i] = store_above(xn, org, ground_height)
+                stored = True
+        if not stored:
             x[i] = st.vec3(xn)
         v[i] = st.vec3(vi)
         return xn
