@@ -51,6 +51,12 @@ LOG_DET_TOL = 1.0e-13
 NEWTON_ITERATIONS = 40
 BRACKET_ITERATIONS = 60
 GOLDEN_ITERATIONS = 40
+# Fast path (no SVD) for fits with det in (FAST_DET_MIN, FAST_DET_MAX) of the
+# rest volume: at most FAST_ITERATIONS fixed-point steps to FAST_TOL (relative).
+FAST_DET_MIN = 0.25
+FAST_DET_MAX = 1.9
+FAST_ITERATIONS = 8
+FAST_TOL = 1.0e-13
 
 
 @functools.cache
@@ -139,6 +145,47 @@ def _nearest_func64():
         return (sp[0] - s1) * (sp[0] - s1) + (sp[1] - s2) * (sp[1] - s2) + (sp[2] - s3) * (sp[2] - s3)
 
     @wp.func
+    def fixed_point(B0: mat33):
+        # The fast path, for fits of less than FAST_DET_MAX times the rest
+        # volume (where the + branch holds the only minimiser): the
+        # stationarity condition B - B0 = mu B⁻ᵀ as a fixed-point iteration
+        # B <- B0 + mu B⁻ᵀ, mu from det(B0 + mu B⁻ᵀ) = det B, a cubic in mu
+        # (det(Bᵀ B0 + mu I) = det B), solved by Newton from the last mu. It
+        # contracts by about |mu| / s² per iteration: a few iterations near
+        # rest, a miss (then the SVD path) for strong deformations. No SVD.
+        d0 = wp.determinant(B0)
+        B = B0
+        ok = bool(False)
+        if d0 > scalar(FAST_DET_MIN) and d0 < scalar(FAST_DET_MAX):
+            B = B0 * (scalar(1.0) / wp.cbrt(d0))
+            mu = scalar(0.0)
+            scale = scalar(0.0)
+            for i in range(3):
+                for j in range(3):
+                    scale = wp.max(scale, wp.abs(B0[i, j]))
+            for _ in range(FAST_ITERATIONS):
+                C = wp.transpose(wp.inverse(B))
+                M = wp.transpose(B) * B0
+                c2 = M[0, 0] + M[1, 1] + M[2, 2]
+                c1 = scalar(0.5) * (c2 * c2 - wp.ddot(M, wp.transpose(M)))
+                c0 = wp.determinant(M)
+                rhs = wp.determinant(B)
+                for _j in range(4):
+                    p = ((mu + c2) * mu + c1) * mu + c0 - rhs
+                    dp = (scalar(3.0) * mu + scalar(2.0) * c2) * mu + c1
+                    mu = mu - p / dp
+                Bn = B0 + mu * C
+                err = scalar(0.0)
+                for i in range(3):
+                    for j in range(3):
+                        err = wp.max(err, wp.abs(Bn[i, j] - B[i, j]))
+                B = Bn
+                if err <= scalar(FAST_TOL) * scale:
+                    ok = True
+                    break
+        return B, ok
+
+    @wp.func
     def nearest(apq: mat33, G: mat33, R: mat33):
         det_g = wp.determinant(G)
         if not (det_g > scalar(0.0)):
@@ -147,6 +194,9 @@ def _nearest_func64():
         k = wp.cbrt(det_g)
         B0 = (apq * wp.transpose(G)) * k
         A0 = (B0 * G) * (scalar(1.0) / k)
+        B, converged = fixed_point(B0)
+        if converged:
+            return (B * G) * (scalar(1.0) / k), A0, True
         U = mat33()
         s = vec3()
         V = mat33()

@@ -2,7 +2,8 @@
 
 The kernel finds A* = argmin over det A = 1 of tr((A - A0) A_qq (A - A0)ᵀ)
 by a Newton iteration on one branch or two; the reference scans every
-stationary point on a fine grid and keeps the nearest. Cases: random rest
+stationary point on a fine grid and keeps the nearest. Fits near a rotation
+take the kernel's fixed-point path (no SVD), the others its SVD path. Cases: random rest
 moments (condition numbers to ~1e3) and fits that shrink, stretch up to 4x,
 invert (det A0 < 0) or crush; isotropic rest shapes scaled uniformly, where
 past s ≈ 1.9 the nearest fit squashes one axis and the minimiser is not
@@ -89,6 +90,17 @@ def random_cases(rng, scale=1.0, mass=1.0):
     return np.array(aqq), np.array(a0)
 
 
+def near_rest_cases(rng):
+    """Fits within ~1% of a rotation (volume change up to ~3%): the kernel's fixed-point path, no SVD."""
+    aqq, a0 = [], []
+    for _ in range(120):
+        x = rng.normal(size=(3, 3))
+        aqq.append(x @ x.T + 0.1 * np.eye(3))
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        a0.append((np.eye(3) + rng.normal(0, 0.01, (3, 3))) @ q * np.sign(np.linalg.det(q)))
+    return np.array(aqq), np.array(a0)
+
+
 def uniform_cases():
     aqq, a0 = [], []
     for s in np.linspace(0.3, 4.0, 38):
@@ -104,12 +116,16 @@ def residual(a, a0, aqq):
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])
 @pytest.mark.parametrize(
-    "which", ["random", "uniform", "tiny", "huge"], ids=["random", "uniform-scale", "1mm-1g", "1km-1e9kg"]
+    "which",
+    ["random", "near-rest", "uniform", "tiny", "huge"],
+    ids=["random", "near-rest", "uniform-scale", "1mm-1g", "1km-1e9kg"],
 )
 def test_nearest_volume_preserving_matches_reference(nearest_kernel, precision, which):
     rng = np.random.default_rng(3)
     if which == "uniform":
         aqq, a0 = uniform_cases()
+    elif which == "near-rest":
+        aqq, a0 = near_rest_cases(rng)
     else:
         scale, mass = {"random": (1.0, 1.0), "tiny": (1e-3, 1e-3), "huge": (1e3, 1e9)}[which]
         aqq, a0 = random_cases(rng, scale, mass)
