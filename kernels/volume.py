@@ -23,7 +23,9 @@ Solution: with any factor F, F Fᵀ = A_qq, and B = A F the problem is the
 Frobenius-nearest B to B₀ = A₀ F with det B = det F. From the SVD
 B₀ = U diag(s) Vᵀ (Warp's svd3 returns det U = det V = +1, so an inverted
 fit has a negative s), B = U diag(s') Vᵀ with s'ᵢ (s'ᵢ - sᵢ) = μ for one
-Lagrange multiplier μ, each s'ᵢ a root (sᵢ ± sqrt(sᵢ² + 4μ)) / 2. The
+Lagrange multiplier μ, each s'ᵢ a root (sᵢ ± sqrt(sᵢ² + 4μ)) / 2 (the same
+condition as B - B₀ = μ B⁻ᵀ, which near a rotation converges as a fixed-point
+iteration without any SVD: the fast path tried first). The
 minimiser takes the + root for the two larger sᵢ and either root for the
 smallest, s₃: a fit stretched so much that even μ = -s₃²/4 leaves
 det > 1 is brought to volume by squashing its thinnest direction (the −

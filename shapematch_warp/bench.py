@@ -13,10 +13,13 @@ A row's throughput is the best of several repetitions of one frame
 (``substeps`` substeps), in vertex-steps/s.
 
 ``--features`` measures instead what compiling out unused features is worth:
-the same feature-free objects (no ground, pins, clusters or plasticity) with
-the kernel variant the Solver picks for them, and with the variant that has
-every feature flag on (features present but inert: a ground far below, no
-pinned vertex, one group per object, no plastic flow), launched the same way.
+the same feature-free objects (no ground, colliders, pins, clusters,
+plasticity or collisions) with the kernel variant the Solver picks for them,
+with the variant that has every step-kernel feature flag on (features
+present but inert: a ground and a static sphere collider far below, no
+pinned vertex, one group per object, no plastic flow), launched the same
+way, and with that plus object-object collisions switched on (the contact
+stage runs every substep, objects 1.2 m apart never touch).
 """
 
 from __future__ import annotations
@@ -34,7 +37,6 @@ import warp as wp
 from .builder import Clusters, Material, ModelBuilder, quad_coords
 from .kernels.stream import stream_kernel
 from .meshes import make_primitive
-from .model import Ground
 from .solver import Solver
 
 
@@ -53,11 +55,21 @@ class Row:
 
 
 def build_icospheres(
-    count: int, subdivisions: int, model: str, ground: bool = True, precision="float32", clusters: int = 1
+    count: int,
+    subdivisions: int,
+    model: str,
+    ground: bool = True,
+    precision="float32",
+    clusters: int = 1,
+    inert: bool = False,
+    collisions: bool = False,
 ):
     """``count`` icospheres in a grid above the ground, one model for all.
 
     ``clusters`` > 1 cuts each into n x n x n overlapping groups, n = round(cbrt(clusters)).
+    ``inert`` adds a ground and a static sphere collider 1000 km below, which
+    nothing reaches; ``collisions`` switches object-object contact on (the
+    spheres, 1.2 m apart, never touch).
     """
     mesh = make_primitive("icosphere", subdivisions=subdivisions, radius=0.5)
     n = round(clusters ** (1.0 / 3.0))
@@ -65,6 +77,11 @@ def build_icospheres(
     b = ModelBuilder()
     if ground:
         b.set_ground(0.0, 0.4, 0.5)
+    if inert:
+        b.set_ground(-1.0e6, 0.4, 0.5)
+        b.add_sphere_collider((0.0, 0.0, -1.0e6), 1.0)
+    if collisions:
+        b.set_collisions(thickness=0.01, resolution=16)
     side = math.ceil(math.sqrt(count))
     mat = Material(model=model, stiffness=1.0e4, beta=0.5, damping=1.0)
     for k in range(count):
@@ -215,21 +232,21 @@ class FeatureRow:
     model: str
     bare: float = math.nan
     all_features: float = math.nan
+    with_collisions: float = math.nan
 
 
 def with_inert_features(model):
-    """``model`` flagged with every feature (ground, pins, clusters, plasticity), none of them acting.
+    """``model`` (built with ``inert``) flagged also with pins, clusters and plasticity, none of them acting.
 
-    The ground lies far below anything, no vertex is pinned, every object is
-    one group and nothing is plastic, so a Solver built on it runs the
-    all-features kernel variant on the same physics. The arrays that the
-    variant reads per vertex or group are given their full size.
+    No vertex is pinned, every object is one group and nothing is plastic, so
+    a Solver built on it runs the all-features kernel variant on the same
+    physics. The arrays that the variant reads per vertex or group are given
+    their full size.
     """
     with wp.ScopedDevice(model.device):
         pinned = wp.zeros(model.vertex_count, dtype=wp.uint8)
     return dataclasses.replace(
         model,
-        ground=Ground(height=-1.0e30, restitution=0.0, friction=0.0),
         vertex_pinned=pinned,
         has_pins=True,
         has_clusters=True,
@@ -240,26 +257,36 @@ def with_inert_features(model):
 def measure_features(
     row: FeatureRow, substeps: int, repeats: int, polar: str, threads: int | None
 ) -> FeatureRow:
-    """Fills ``row``: the Solver's own variant and the all-features variant, measured alternately."""
+    """Fills ``row``: the Solver's own variant, all features, all plus collisions; measured alternately."""
     subdiv = {42: 1, 162: 2, 642: 3}[row.vertices_per_object]
-    bare_model = build_icospheres(row.objects, subdiv, row.model, ground=False)
+
+    def build(**kw):
+        return build_icospheres(row.objects, subdiv, row.model, ground=False, **kw)
+
+    bare_model = build()
+    models = (
+        bare_model,
+        with_inert_features(build(inert=True)),
+        with_inert_features(build(inert=True, collisions=True)),
+    )
     dt = 1.0 / (60 * substeps)
     runs = []
-    for model in (bare_model, with_inert_features(bare_model)):
+    for model in models:
         solver = Solver(model, dt, polar=polar, threads=threads)
         state = model.state()
         solver.advance(state, substeps)  # capture the graph and warm up
         runs.append((solver, state, model))
-    f0, f1 = runs[0][0].features, runs[1][0].features
-    assert not (f0.ground or f0.pins or f0.clusters or f0.plasticity)
-    assert f1.ground and f1.pins and f1.clusters and f1.plasticity
+    f0, f1, f2 = (r[0].features for r in runs)
+    assert not (f0.ground or f0.colliders or f0.pins or f0.clusters or f0.plasticity or f0.collisions)
+    assert f1.ground and f1.colliders and f1.pins and f1.clusters and f1.plasticity and not f1.collisions
+    assert f2.collisions
     vs = bare_model.vertex_count * substeps
-    rates = [[], []]
-    for _ in range(3):  # alternate, so that both see the same machine load
+    rates = [[], [], []]
+    for _ in range(3):  # alternate, so that all see the same machine load
         for k, (solver, state, model) in enumerate(runs):
             state.assign(model.state())
             rates[k].append(_best_rate(lambda s=solver, st=state: s.advance(st, substeps), vs, repeats))
-    row.bare, row.all_features = max(rates[0]), max(rates[1])
+    row.bare, row.all_features, row.with_collisions = (max(r) for r in rates)
     for solver, _, _ in runs:
         solver.close()
     return row
@@ -269,13 +296,15 @@ def format_feature_table(rows: list[FeatureRow]) -> str:
     """Markdown table of the feature comparison rows."""
     lines = [
         "| case | objects x vertices | model | feature-free kernel [M vertex-steps/s] "
-        "| all features compiled in [M/s] | feature-free / all |",
-        "|---|---|---|---:|---:|---:|",
+        "| all features compiled in [M/s] | feature-free / all | all + collisions [M/s] "
+        "| feature-free / all + collisions |",
+        "|---|---|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r.name} | {r.objects} x {r.vertices_per_object} | {r.model} | {r.bare / 1e6:.1f} "
-            f"| {r.all_features / 1e6:.1f} | {r.bare / r.all_features:.2f} |"
+            f"| {r.all_features / 1e6:.1f} | {r.bare / r.all_features:.2f} "
+            f"| {r.with_collisions / 1e6:.1f} | {r.bare / r.with_collisions:.2f} |"
         )
     return "\n".join(lines)
 
@@ -338,7 +367,8 @@ def main(argv: list[str] | None = None) -> int:
             measure_features(r, args.substeps, args.repeats, args.polar, args.threads)
             print(
                 f"  {r.name}: {r.objects} x {r.vertices_per_object} {r.model}: {r.bare / 1e6:.1f} M/s "
-                f"bare, {r.all_features / 1e6:.1f} M/s all features",
+                f"bare, {r.all_features / 1e6:.1f} M/s all features, "
+                f"{r.with_collisions / 1e6:.1f} M/s with collisions",
                 file=sys.stderr,
             )
         print(format_feature_table(frows))
