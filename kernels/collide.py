@@ -38,7 +38,7 @@ import functools
 
 import warp as wp
 
-from .contact import collider_struct, ground_response_func, static_contacts_func, store_above_func
+from .contact import collider_struct, static_response_func
 from .sdf import sdf_funcs
 from .types import types_for
 
@@ -312,9 +312,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
     scalar = compute
     vec3 = t.vec3
     pair_count = pair_count_func(compute, shards)
-    ground_response = ground_response_func(scalar)
-    static_contacts = static_contacts_func(scalar, storage)
-    store_above = store_above_func(scalar, storage)
+    static_response, store = static_response_func(scalar, storage, local, ground, colliders)
     Colliders = collider_struct(storage)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -361,30 +359,15 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
                     dv[k, i] = vec3(scalar(0.0))
                     if last != 0:
                         count[k, i] = scalar(0.0)
-                xn = vec3(x[i]) + sdx
-                vn = vec3(v[i]) + sdv
-                # Static contacts in world coordinates (see the step kernel).
-                xw = xn
+                # The ground and static colliders again: a push must not end inside them.
+                org = vec3(scalar(0.0))
                 if wp.static(local):
-                    xw = xn + vec3(origin[o])
-                xo = xw
-                if wp.static(ground):
-                    xo, vn = ground_response(
-                        xo, vn, ground_height, ground_restitution, ground_friction, bounce_speed, h
-                    )
-                if wp.static(colliders):
-                    xo, vn = static_contacts(xo, vn, static_colliders, bounce_speed, h)
-                if wp.static(local):
-                    xn = xn + (xo - xw)
-                else:
-                    xn = xo
-                stored = False
-                if wp.static(local and ground):
-                    if xn[2] + scalar(origin[o][2]) <= ground_height + wp.abs(xn[2]) * scalar(2.4e-7):
-                        x[i] = store_above(xn, vec3(origin[o]), ground_height)
-                        stored = True
-                if not stored:
-                    x[i] = st.vec3(xn)
+                    org = vec3(origin[o])
+                xn, vn = static_response(
+                    vec3(x[i]) + sdx, vec3(v[i]) + sdv, org, ground_height, ground_restitution,
+                    ground_friction, static_colliders, bounce_speed, h,
+                )  # fmt: skip
+                store(x, i, xn, org, ground_height)
                 v[i] = st.vec3(vn)
 
     return apply_contacts

@@ -266,3 +266,62 @@ def store_above_func(scalar, storage):
         return xs
 
     return store_above
+
+
+@functools.cache
+def static_response_func(scalar, storage, local: bool, ground: bool, colliders: bool):
+    """Returns the ground and static-collider response of one vertex, and its store.
+
+    ``respond(x, v, origin, height, restitution, friction, colliders, bounce_speed, h) -> (x, v)``
+    applies the ground (if ``ground``) and the static colliders (if
+    ``colliders``) in world coordinates. With ``local`` positions (offsets from
+    a float64 origin) the offset takes the response's change only, so an
+    untouched vertex keeps its digits. ``store(x, i, x_new, origin, height)``
+    writes x[i] in storage precision, rounded up onto the ground where it
+    would land a rounding error below it (:func:`store_above_func`).
+    """
+    vec3 = types_for(scalar).vec3
+    svec3 = types_for(storage).vec3
+    Colliders = collider_struct(storage)
+    ground_response = ground_response_func(scalar)
+    static_contacts = static_contacts_func(scalar, storage)
+    store_above = store_above_func(scalar, storage)
+
+    @wp.func
+    def respond(
+        x: vec3,
+        v: vec3,
+        origin: vec3,
+        height: scalar,
+        restitution: scalar,
+        friction: scalar,
+        static_colliders: Colliders,
+        bounce_speed: scalar,
+        h: scalar,
+    ):
+        xw = x
+        if wp.static(local):
+            xw = x + origin
+        xo = xw
+        vo = v
+        if wp.static(ground):
+            xo, vo = ground_response(xo, vo, height, restitution, friction, bounce_speed, h)
+        if wp.static(colliders):
+            xo, vo = static_contacts(xo, vo, static_colliders, bounce_speed, h)
+        if wp.static(local):
+            return x + (xo - xw), vo
+        return xo, vo
+
+    @wp.func
+    def store(x: wp.array(dtype=svec3), i: int, xn: vec3, origin: vec3, height: scalar):
+        stored = False
+        if wp.static(local and ground):
+            # Within float32 rounding of the plane (half an ulp of the offset is
+            # < 6e-8 |z|): stored so that the world position stays on or above it.
+            if xn[2] + origin[2] <= height + wp.abs(xn[2]) * scalar(2.4e-7):
+                x[i] = store_above(xn, origin, height)
+                stored = True
+        if not stored:
+            x[i] = svec3(xn)
+
+    return respond, store

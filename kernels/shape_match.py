@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from .contact import collider_struct, ground_response_func, static_contacts_func, store_above_func
+from .contact import collider_struct, static_response_func
 from .polar import polar_rotation_func
 from .types import MODEL_LINEAR, MODEL_QUADRATIC, MODEL_RIGID, types_for
 from .volume import nearest_volume_preserving_func
@@ -178,9 +178,7 @@ def step_kernel(scalar, features: StepFeatures):
     t = types_for(scalar)
     vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
-    ground = ground_response_func(scalar)
-    static_contacts = static_contacts_func(scalar, storage)
-    store_above = store_above_func(scalar, storage)
+    static_response, store = static_response_func(scalar, storage, local, f.ground, f.colliders)
     nearest_volume_preserving = nearest_volume_preserving_func(scalar)
     squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
 
@@ -373,29 +371,10 @@ def step_kernel(scalar, features: StepFeatures):
         vi = keep * vec3(v[i]) + ah * d + hg
         xn = xi + h * vi
         if wp.static(f.ground or f.colliders):
-            # Contacts in world coordinates; a local position takes the
-            # response's change only, so an untouched vertex keeps its digits.
-            xw = xn
-            if wp.static(local):
-                xw = xn + org
-            xo = xw
-            if wp.static(f.ground):
-                xo, vi = ground(xo, vi, ground_height, ground_restitution, ground_friction, bounce_speed, h)
-            if wp.static(f.colliders):
-                xo, vi = static_contacts(xo, vi, colliders, bounce_speed, h)
-            if wp.static(local):
-                xn = xn + (xo - xw)
-            else:
-                xn = xo
-        stored = False
-        if wp.static(local and f.ground):
-            # Within float32 rounding of the plane (half an ulp of the offset is
-            # < 6e-8 |z|): store so that the world position stays on or above it.
-            if xn[2] + org[2] <= ground_height + wp.abs(xn[2]) * scalar(2.4e-7):
-                x[i] = store_above(xn, org, ground_height)
-                stored = True
-        if not stored:
-            x[i] = st.vec3(xn)
+            xn, vi = static_response(
+                xn, vi, org, ground_height, ground_restitution, ground_friction, colliders, bounce_speed, h
+            )
+        store(x, i, xn, org, ground_height)
         v[i] = st.vec3(vi)
         return xn
 

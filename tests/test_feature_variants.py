@@ -33,7 +33,8 @@ FEATURE_CODE = {
     "collisions": [r"wp::array_store\(var_object_lower\b"],
     "pins": [r"wp::address\(var_vertex_pinned\b"],
     "clusters": [r"wp::address\(var_group_members\b", r"wp::address\(var_vertex_goal_sum\b"],
-    "plasticity": [r"quad_lift_\d+\(", r"wp::inverse\(", r"wp::address\(var_group_plastic\b"],
+    # (not wp::inverse: the volume-preserving fit's fast path inverts a 3x3 too)
+    "plasticity": [r"quad_lift_\d+\(", r"wp::address\(var_group_plastic\b"],
     "quadratic": [r"squares_\d+\(", r"cross_terms_\d+\("],
     "diagnostics": [r"wp::array_store\(var_diag_\w+"],
 }
