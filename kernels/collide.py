@@ -56,7 +56,10 @@ TWO_SIDED = 0.6
 
 @functools.cache
 def pair_count_func(compute, shards: int):
-    """Returns ``pair_count(object_count, o) -> scalar``: object o's pairs this substep, all shards."""
+    """Returns ``pair_count(counts, k) -> scalar``: row k's pairs this substep, summed over the shards.
+
+    ``counts`` is a [shards, N] buffer of pair counts, per object or per vertex.
+    """
 
     @wp.func
     def pair_count(object_count: wp.array2d(dtype=compute), o: int) -> compute:
@@ -163,11 +166,15 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         a = wp.tid() + object_offset
         a0 = object_vertex_start[a]
         a1 = object_vertex_start[a + 1]
+        # The pair counts of this substep's count pass (read, not written,
+        # in the correcting passes).
+        na = scalar(0.0)
         if wp.static(not counting):
             # Only the pairs of objects the count pass found are corrected (a
             # pair that appears within the relaxation waits for the next
             # substep), so the other stages may skip every untouched object.
-            if pair_count(object_count, a) == scalar(0.0):
+            na = pair_count(object_count, a)
+            if na == scalar(0.0):
                 return
         reach = thickness * scalar(REACH)
         pad = wp.vec3f(wp.float32(reach))
@@ -177,8 +184,10 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         b = int(0)
         while wp.bvh_query_next(query, b):
             touched = True
+            nb = scalar(0.0)
             if wp.static(not counting):
-                touched = pair_count(object_count, b) > scalar(0.0)
+                nb = pair_count(object_count, b)
+                touched = nb > scalar(0.0)
             if b != a and touched:
                 lo = vec3(object_lower[b]) - vec3(reach)
                 hi = vec3(object_upper[b]) + vec3(reach)
@@ -242,11 +251,8 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                             lm = wp.length(m2)
                                             if lm > scalar(1.0e-6):
                                                 n = m2 / lm
-                                    ni = scalar(0.0)
-                                    nj = scalar(0.0)
-                                    for k in range(wp.static(shards)):
-                                        ni += count[k, i]
-                                        nj += count[k, j]
+                                    ni = pair_count(count, i)
+                                    nj = pair_count(count, j)
                                     share = scalar(1.0) / wp.max(scalar(1.0), wp.max(ni, nj))
                                     wi = share * wi / wsum
                                     wj = share * wj / wsum
@@ -279,11 +285,6 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                         dVn = -Vn_stop
                                         if first != 0 and -Vn > bounce_speed:
                                             dVn = -(scalar(1.0) + restitution) * Vn
-                                        na = scalar(0.0)
-                                        nb = scalar(0.0)
-                                        for k in range(wp.static(shards)):
-                                            na += object_count[k, a]
-                                            nb += object_count[k, b]
                                         ma = scalar(object_mass[a])
                                         mb = scalar(object_mass[b])
                                         so = scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb))
