@@ -94,18 +94,32 @@ def test_pile_stays_apart_at_every_frame():
     assert np.abs(x[:, :2]).max() < 3.0 + THICKNESS
 
 
+def _known(substeps: int, reason: str):
+    """A substep count at which a test is a strict xfail, with the measured figures as its reason."""
+    return pytest.param(
+        substeps, marks=pytest.mark.xfail(strict=True, reason=f"known: {reason}; issue 5 stays open for it")
+    )
+
+
+def _settle_and_measure(model, substeps: int, threads: int | None = None):
+    """Positions after 2 s and 3 s, velocities at 3 s, at ``substeps`` per 60 Hz frame."""
+    state = model.state()
+    solver = Solver(model, 1.0 / (60 * substeps), threads=threads)
+    solver.advance(state, 120 * substeps)  # 2 s to settle
+    x1 = state.positions()
+    solver.advance(state, 60 * substeps)  # 1 s more
+    return x1, state.positions(), state.v.numpy().astype(np.float64)
+
+
 @pytest.mark.parametrize(
     "substeps",
     [
-        pytest.param(
+        _known(
             2,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known: at 2 substeps the stack stays a stack (no rim slip, no penetration) but it "
-                "leans and creeps ~1.4 cm in the third second, and the lower boxes end each substep with "
-                "~0.04 m/s of the substep's gravity not yet taken out (vmax 0.07): the ground holds only "
-                "the bottom vertices, the rest follow a substep later; issue 5 stays open for it",
-            ),
+            "at 2 substeps the stack stays a stack (no rim slip, no penetration) but it leans and creeps "
+            "~1.4 cm in the third second, and the lower boxes end each substep with ~0.04 m/s of the "
+            "substep's gravity not yet taken out (vmax 0.07): the ground holds only the bottom vertices, the "
+            "rest follow a substep later",
         ),
         16,
     ],
@@ -119,13 +133,7 @@ def test_stack_of_boxes_comes_to_rest(substeps):
         b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=3.0),
                      position=(0.0, 0.0, 0.2 + k * (0.4 + 2 * THICKNESS)))  # fmt: skip
     model = b.finalize("cpu")
-    state = model.state()
-    solver = Solver(model, 1.0 / (60 * substeps))
-    solver.advance(state, 120 * substeps)  # 2 s to settle
-    x1 = state.positions()
-    solver.advance(state, 60 * substeps)  # 1 s more
-    x2 = state.positions()
-    v = state.v.numpy().astype(np.float64)
+    x1, x2, v = _settle_and_measure(model, substeps)
     slices = _slices(model)
     # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
     assert np.abs(x2 - x1).max() < 5e-3, np.abs(x2 - x1).max()
@@ -140,23 +148,15 @@ def test_stack_of_boxes_comes_to_rest(substeps):
 @pytest.mark.parametrize(
     "substeps",
     [
-        pytest.param(
+        _known(
             2,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known: the pile stays apart and inside its box, but its vertices jitter (vmax 0.49 "
-                "m/s; the spheres' centres move at most 0.05 m/s) and it creeps 45 mm in the third second; "
-                "issue 5 stays open for it",
-            ),
+            "the pile stays apart and inside its box, but its vertices jitter (vmax 0.49 m/s; the spheres' "
+            "centres move at most 0.05 m/s) and it creeps 45 mm in the third second",
         ),
-        pytest.param(
+        _known(
             16,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known: the pile stays apart and inside its box, but its vertices jitter (vmax 0.14 "
-                "m/s; the spheres' centres move at most 0.006 m/s) and it creeps 15 mm in the third "
-                "second; issue 5 stays open for it",
-            ),
+            "the pile stays apart and inside its box, but its vertices jitter (vmax 0.14 m/s; the spheres' "
+            "centres move at most 0.006 m/s) and it creeps 15 mm in the third second",
         ),
     ],
 )
@@ -183,13 +183,7 @@ def test_pile_of_spheres_comes_to_rest(substeps):
     for p in positions[:16]:
         b.add_object(ball.vertices, ball.faces, soft, position=p)
     model = b.finalize("cpu")
-    state = model.state()
-    solver = Solver(model, 1.0 / (60 * substeps), threads=1)
-    solver.advance(state, 120 * substeps)  # 2 s to settle
-    x1 = state.positions()
-    solver.advance(state, 60 * substeps)  # 1 s more
-    x2 = state.positions()
-    v = state.v.numpy().astype(np.float64)
+    x1, x2, v = _settle_and_measure(model, substeps, threads=1)
     slices = _slices(model)
     # Apart, on the ground and inside the box.
     for a, b_ in itertools.permutations(range(len(slices)), 2):
