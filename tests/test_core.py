@@ -57,9 +57,11 @@ APQ_TOL = {"float32": 32 * EPS32, "float64": 256 * EPS64}
 # 64 eps; measured 2.8 eps (float32 svd64) and 7.2 eps (float32 "svd"), both
 # on the mirrored object, 8 eps (float64).
 ROTATION_TOL = {"float32": 64 * EPS32, "float64": 64 * EPS64}
-# Goal map T of rigid and linear objects: R, or A = A_pq A_qq⁻¹ with
-# cond(A_qq) <= 11 here, normalised by cbrt(det A): ~cond eps on top of R's
-# error. 64 eps; measured 7.2 eps (float32), 5.5 eps (float64).
+# Goal map T of rigid and linear objects: R, or the volume-preserving map
+# nearest A = A_pq A_qq⁻¹ with cond(A_qq) <= 11 here: ~cond eps on top of R's
+# error. 64 eps; measured 7.2 eps (float32), 5.5 eps (float64) with the cube-root
+# normalisation used before kernels/volume.py, not re-measured since (the
+# bound holds).
 TRANSFORM_TOL = {"float32": 64 * EPS32, "float64": 64 * EPS64}
 # Goal map Ã = Ã_pq Ã_qq⁺ of quadratic objects: the 9x9 rest moment has
 # cond(Ã_qq) up to 4.3e3 here (the torus, scaled 1 : 1.5 : 0.8), and its
@@ -68,10 +70,11 @@ TRANSFORM_TOL = {"float32": 64 * EPS32, "float64": 64 * EPS64}
 # insensitive to it. Measured 1.6e-6 (float32) and 3.9e-14 (float64). float32:
 # 5e-5, a tenth of the cond bound; float64: the cond bound.
 QUAD_TRANSFORM_TOL = {"float32": 5.0e-5, "float64": 1.0e-12}
-# Note: a float32-rounded exponent in cbrt(det) (``scalar(1.0 / 3.0)`` in a
-# Warp kernel is a float32 literal) gives float64 errors of 2e-10 (linear T),
+# Note (from the cube-root normalisation used before): a float32-rounded
+# exponent in cbrt(det) (``scalar(1.0 / 3.0)`` in a Warp kernel is a float32
+# literal) gave float64 errors of 2e-10 (linear T),
 # 1.4e-9 (quadratic T), 1.3e-10 (goals), 5e-11 (x), 7e-8 (trajectory): it fails
-# all the float64 bounds here.
+# all the float64 bounds here (wp.cbrt is used since).
 
 # The iterative polar decomposition (Müller et al. 2016) converges linearly,
 # about 3x per iteration near a rotation, and stops once its update is below
