@@ -83,7 +83,15 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     (momentum is kept exactly) and none is applied many times over.
 
     A pair (vertex i of A, nearest rest vertex j of B) is active while i is
-    closer than ``thickness`` to B's surface:
+    closer than ``thickness`` to B's surface. That surface is B's actual one
+    near j: the grid gives the distance to B's rest surface under its linear
+    fit, less j's displacement from its place under that fit along the
+    normal. Measured on the stack of 5 boxes at 16 substeps: against the fitted
+    surface, both faces of a contact were dented a thickness deep (each object
+    kept out of the other's undented shape), the next fit undid the dents at
+    ~1 m/s into the contact every substep, and the stack kept vmax 0.040 m/s
+    and crept 1.5 mm a second; against the actual surface, 0.010 m/s and 0.3 mm.
+
 
     - normal: B's normal at i blended with the opposite of A's own rest
       normal at i (weight :data:`TWO_SIDED`). Where a rim meets a rim (a
@@ -96,8 +104,14 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       relative tangential displacement of the substep, h (v_i - v_j)_t, is
       removed while it is within ``friction`` x the normal correction
       (sticking, so a resting stack does not creep), else reduced by that
-      much (sliding). The push-out writes no velocity: recovering an overlap
-      must not become a bounce;
+      much (sliding). The normal correction is the push-out or, where larger,
+      the approach stopped (below) times h: at rest the gap is held at the
+      thickness by stopping the approach, with next to no push-out, and a
+      bound by the push-out alone let the contact slide (the stack of 5
+      boxes at 2 substeps: creep 51 mm in the third second, 30 mm with
+      this bound). The
+      push-out writes no velocity: recovering an overlap must not become a
+      bounce;
     - object velocity (``object_dv``, split by the objects' masses): the
       approach of the two objects' centres of mass along n is stopped (or,
       faster than the bounce speed in the ``first`` iteration, reflected
@@ -217,8 +231,13 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                             if glen > scalar(0.0):
                                 phi = phi * wp.length(grad) / glen
                             n = gw / wp.max(glen, scalar(1.0e-30))
+                            j = b0 + grid_nearest[node]
+                            # B's actual surface near j, not its fitted one: j's
+                            # displacement from its place under B's linear fit
+                            # (see collide_kernel).
+                            fit_j = vec3(object_center[b]) + F * vec3(vertex_rest[j])
+                            phi = phi - wp.dot(vec3(x[j]) - fit_j, n)
                             if glen > scalar(0.0) and phi < reach:
-                                j = b0 + grid_nearest[node]
                                 wi = scalar(1.0) / scalar(vertex_mass[i])
                                 wj = scalar(1.0) / scalar(vertex_mass[j])
                                 if wp.static(pins):
@@ -263,24 +282,28 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     gap = wp.max(scalar(0.0), phi - thickness) / h
                                     vrel = vec3(v[i]) - vec3(v[j])
                                     vn = wp.dot(vrel, n)
-                                    # Coulomb, position form: the normal correction
+                                    # Velocity: the objects' approach (their centres'
+                                    # velocities) is stopped between the objects as
+                                    # wholes, what is left of the vertices' approach
+                                    # between the two vertices (all of it, or beyond the
+                                    # thickness all that would cross it).
+                                    Vn = wp.dot(object_velocity[a] - object_velocity[b], n)
+                                    Vn_stop = wp.min(scalar(0.0), Vn + gap)
+                                    vn_own = vn - Vn_stop
+                                    dvn = wp.max(scalar(0.0), -vn_own - gap)
+                                    # Coulomb, position form: the normal correction (the
+                                    # push-out, or the approach stopped over the substep)
                                     # bounds the tangential one.
+                                    normal = wp.max(depth, h * (dvn - Vn_stop))
                                     dt = h * (vrel - vn * n)
                                     lt = wp.length(dt)
                                     corr_t = vec3(scalar(0.0))
                                     if lt > scalar(0.0):
-                                        corr_t = -dt * wp.min(scalar(1.0), friction * depth / lt)
+                                        corr_t = -dt * wp.min(scalar(1.0), friction * normal / lt)
                                     corr = depth * n + corr_t
-                                    # Velocity: the sliding is reduced as the positions
-                                    # are; the push-out itself writes none. The objects'
-                                    # approach (their centres' velocities) is stopped
-                                    # between the objects as wholes, what is left of the
-                                    # vertices' approach between the two vertices (all of
-                                    # it, or beyond the thickness all that would cross it).
-                                    Vn = wp.dot(object_velocity[a] - object_velocity[b], n)
-                                    Vn_stop = wp.min(scalar(0.0), Vn + gap)
-                                    vn_own = vn - Vn_stop
-                                    dvel = corr_t / h + wp.max(scalar(0.0), -vn_own - gap) * n
+                                    # The sliding is reduced in velocity as the positions
+                                    # are; the push-out itself writes none.
+                                    dvel = corr_t / h + dvn * n
                                     if Vn_stop < scalar(0.0):
                                         dVn = -Vn_stop
                                         if first != 0 and -Vn > bounce_speed:

@@ -116,10 +116,10 @@ def _settle_and_measure(model, substeps: int, threads: int | None = None):
     [
         _known(
             2,
-            "at 2 substeps the stack stays a stack (no rim slip, no penetration) but it leans and creeps "
-            "~1.4 cm in the third second, and the lower boxes end each substep with ~0.04 m/s of the "
-            "substep's gravity not yet taken out (vmax 0.07): the ground holds only the bottom vertices, the "
-            "rest follow a substep later",
+            "at 2 substeps the stack stays a stack (no penetration) but its top box slides: creep 30 mm "
+            "in the third second, vmax 0.053, centres up to 0.034 m/s. At 2 substeps k h^2 saturates at 1, "
+            "and each contact face is dented ~10 mm every substep (one substep's fall: 0.7 mm), undone by "
+            "the next fit",
         ),
         16,
     ],
@@ -150,13 +150,13 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but its vertices jitter (vmax 0.49 m/s; the spheres' "
-            "centres move at most 0.05 m/s) and it creeps 45 mm in the third second",
+            "the pile stays apart and inside its box, but it creeps 71 mm in the third second (centres up to "
+            "0.10 m/s, vertices 0.20 m/s)",
         ),
         _known(
             16,
-            "the pile stays apart and inside its box, but its vertices jitter (vmax 0.14 m/s; the spheres' "
-            "centres move at most 0.006 m/s) and it creeps 15 mm in the third second",
+            "the pile stays apart and inside its box, but one sphere still rolls (creep 15 mm in the third "
+            "second, centres up to 0.013 m/s) and the soft spheres wobble (vmax 0.059 m/s)",
         ),
     ],
 )
