@@ -6,8 +6,9 @@ bounds and frame, see ``StepFeatures.collisions``):
 1. a ``wp.Bvh`` over the objects' bounds, refitted once per substep, finds
    the objects whose bounds overlap (cost grows with the touching pairs, not
    with the square of the object count);
-2. :func:`object_velocity_kernel` writes each object's centre-of-mass
-   velocity, then :func:`collide_kernel`, one thread per object A: for each
+2. :func:`object_velocity_kernel` writes each object's rigid motion
+   (centre of mass, its velocity, angular velocity and inverse inertia),
+   then :func:`collide_kernel`, one thread per object A: for each
    overlapping object B, every vertex of A inside B's bounds is mapped into
    B's rest frame, p_r = F_B⁻¹ (p - c_B) (F_B: B's linear goal map this
    substep, its rotation with the fitted stretch), and looked up in the
@@ -19,19 +20,21 @@ bounds and frame, see ``StepFeatures.collisions``):
    :func:`collide_kernel`; position form,
    with sticking friction on the substep's relative tangential displacement,
    no velocity from the push), the two objects' approach is stopped between
-   the objects as wholes, and the rest of the vertices' approach between the
-   two vertices. Each pair's corrections go to buffers of the launching
-   thread, so CPU shards never write the same memory;
-3. :func:`apply_kernel`, one thread per vertex: its corrections are
+   the objects as rigid bodies (an impulse through the contact point), and
+   the rest of the vertices' approach between the two vertices. Each pair's
+   corrections go to buffers of the launching thread, so CPU shards never
+   write the same memory;
+3. :func:`apply_kernel`, one thread per object: its vertices' corrections are
    applied, then the ground and static colliders again.
 
 Steps 2-3 are relaxed (Jacobi) ``solver.CONTACT_ITERATIONS`` times per
 substep, each time with the objects' velocities taken afresh, so that a
 column of objects passes its weight down within a few substeps.
 
-B's shape is taken as its rest shape under its linear fit: its
-deformation beyond that (bending, local dents) is ignored, which is the
-price of a lookup that costs the same whatever the penetration depth.
+B's shape is taken as its rest shape under its linear fit, moved by the
+nearest rest vertex's own displacement from that fit: a lookup that costs
+the same whatever the penetration depth, exact where B deforms smoothly
+around the contact.
 """
 
 import functools
@@ -112,12 +115,21 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       this bound). The
       push-out writes no velocity: recovering an overlap must not become a
       bounce;
-    - object velocity (``object_dv``, split by the objects' masses): the
-      approach of the two objects' centres of mass along n is stopped (or,
-      faster than the bounce speed in the ``first`` iteration, reflected
-      with the restitution). A contact vertex alone is too light to carry
-      the objects above it: stopped only there, the next substep's fit
-      carries it back in, and a stack's faces dent and slip past each other;
+    - object velocity (``object_dv``, ``object_dw``): the objects as rigid
+      bodies (centre-of-mass velocity V, angular velocity ω = I⁻¹ L, from
+      :func:`object_velocity_kernel`). Their approach at the contact point,
+      (V_A + ω_A × r_A - V_B - ω_B × r_B) · n, is stopped (or, faster than
+      the bounce speed in the ``first`` iteration, reflected with the
+      restitution) by an impulse through the point, with the rigid bodies'
+      inverse masses along n, and their sliding there by a tangential one of
+      at most ``friction`` x the normal one. A contact vertex alone is too
+      light to carry the objects above it: stopped only there, the next
+      substep's fit carries it back in. Through the point rather than between
+      the centres, an off-centre contact turns the objects as well: measured
+      on the sphere pile (4 seeds), creep in the third second at 2 substeps
+      38-71 mm between centres, 5-15 mm through the point. The apply pass also
+      moves the vertices by h times this velocity change, so that the stopped
+      approach does not sink into the substep's positions;
     - vertex velocity (``dv``): what is left of the vertices' approach
       relative to their objects is stopped (all of it: capped at what had
       closed the gap, a resting pair kept part of the shape match's pull back
@@ -169,12 +181,16 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         object_center: wp.array(dtype=st.vec3),
         object_frame: wp.array(dtype=st.mat33),
         object_velocity: wp.array(dtype=vec3),
+        object_omega: wp.array(dtype=vec3),
+        object_com: wp.array(dtype=vec3),
+        object_inertia_inv: wp.array(dtype=mat33),
         shard: int,
         # Out (this shard's rows of the buffers; counts: read all rows):
         dx: wp.array2d(dtype=vec3),
         dv: wp.array2d(dtype=vec3),
         count: wp.array2d(dtype=scalar),
         object_dv: wp.array2d(dtype=vec3),
+        object_dw: wp.array2d(dtype=vec3),
         object_count: wp.array2d(dtype=scalar),
     ):
         a = wp.tid() + object_offset
@@ -287,7 +303,16 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     # wholes, what is left of the vertices' approach
                                     # between the two vertices (all of it, or beyond the
                                     # thickness all that would cross it).
-                                    Vn = wp.dot(object_velocity[a] - object_velocity[b], n)
+                                    # The objects' rigid velocities at the contact point
+                                    # (centre of mass velocity and angular velocity).
+                                    ra = vec3(x[i]) - object_com[a]
+                                    rb = p - object_com[b]
+                                    if wp.static(local):
+                                        rb = p - (object_com[b] + vec3(origin[b]))
+                                    u = (object_velocity[a] + wp.cross(object_omega[a], ra)) - (
+                                        object_velocity[b] + wp.cross(object_omega[b], rb)
+                                    )
+                                    Vn = wp.dot(u, n)
                                     Vn_stop = wp.min(scalar(0.0), Vn + gap)
                                     vn_own = vn - Vn_stop
                                     dvn = wp.max(scalar(0.0), -vn_own - gap)
@@ -308,12 +333,31 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                         dVn = -Vn_stop
                                         if first != 0 and -Vn > bounce_speed:
                                             dVn = -(scalar(1.0) + restitution) * Vn
-                                        ma = scalar(object_mass[a])
-                                        mb = scalar(object_mass[b])
-                                        so = scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb))
-                                        dV = (dVn * so) * n
-                                        wp.atomic_add(object_dv, shard, a, (mb / (ma + mb)) * dV)
-                                        wp.atomic_add(object_dv, shard, b, -(ma / (ma + mb)) * dV)
+                                        # A rigid-body impulse J at the contact point: the
+                                        # normal one stops the approach, the tangential one
+                                        # (Coulomb, at most friction x the normal one) the
+                                        # sliding of the rigid motions.
+                                        wa = scalar(1.0) / scalar(object_mass[a])
+                                        wb = scalar(1.0) / scalar(object_mass[b])
+                                        Ia = object_inertia_inv[a]
+                                        Ib = object_inertia_inv[b]
+                                        ka = wp.cross(ra, n)
+                                        kb = wp.cross(rb, n)
+                                        lam = dVn / (wa + wb + wp.dot(ka, Ia * ka) + wp.dot(kb, Ib * kb))
+                                        J = lam * n
+                                        ut = u - Vn * n
+                                        lu = wp.length(ut)
+                                        if lu > scalar(0.0):
+                                            tdir = ut / lu
+                                            ta = wp.cross(ra, tdir)
+                                            tb = wp.cross(rb, tdir)
+                                            kt = wa + wb + wp.dot(ta, Ia * ta) + wp.dot(tb, Ib * tb)
+                                            J = J - wp.min(lu / kt, friction * lam) * tdir
+                                        J = J * (scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb)))
+                                        wp.atomic_add(object_dv, shard, a, wa * J)
+                                        wp.atomic_add(object_dv, shard, b, -wb * J)
+                                        wp.atomic_add(object_dw, shard, a, Ia * wp.cross(ra, J))
+                                        wp.atomic_add(object_dw, shard, b, -(Ib * wp.cross(rb, J)))
                                     wp.atomic_add(dx, shard, i, wi * corr)
                                     wp.atomic_add(dx, shard, j, -wj * corr)
                                     wp.atomic_add(dv, shard, i, wi * dvel)
@@ -326,8 +370,10 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
 def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
     """Returns the kernel applying the shards' contact buffers; launch with dim = objects of a shard.
 
-    x += dx and v += dv + object_dv (the vertex's object), then the ground
-    and static colliders again (a push must not end below the ground).
+    v += dv + the rigid velocity change of the vertex's object
+    (object_dv + object_dw × r, r from its centre of mass) and x += dx + h
+    times that rigid change, then the ground and static colliders again (a
+    push must not end below the ground).
     ``last``: also clear the pair counts (the substep's last iteration).
     """
     st = types_for(storage)
@@ -357,7 +403,10 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         dv: wp.array2d(dtype=vec3),
         count: wp.array2d(dtype=scalar),
         object_dv: wp.array2d(dtype=vec3),
+        object_dw: wp.array2d(dtype=vec3),
         object_count: wp.array2d(dtype=scalar),
+        # The objects' centres of mass (object_velocity_kernel):
+        object_com: wp.array(dtype=vec3),
         # State in/out:
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
@@ -369,13 +418,23 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         o = wp.tid() + object_offset
         if pair_count(object_count, o) == scalar(0.0):
             return
-        for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
-            sdx = vec3(scalar(0.0))
-            sdv = vec3(scalar(0.0))
+        dV = vec3(scalar(0.0))
+        dW = vec3(scalar(0.0))
+        for k in range(wp.static(shards)):
+            dV += object_dv[k, o]
+            dW += object_dw[k, o]
+        com = object_com[o]
+        start = object_vertex_start[o]
+        end = object_vertex_start[o + 1]
+        for i in range(start, end):
+            # The objects' velocity change, and the position it would have
+            # made in this substep (the approach stopped does not sink in).
+            sdv = dV + wp.cross(dW, vec3(x[i]) - com)
+            sdx = h * sdv
             n = scalar(0.0)
             for k in range(wp.static(shards)):
                 sdx += dx[k, i]
-                sdv += dv[k, i] + object_dv[k, o]
+                sdv += dv[k, i]
                 n += count[k, i]
             if n > scalar(0.0) or wp.length_sq(sdx) + wp.length_sq(sdv) > scalar(0.0):
                 for k in range(wp.static(shards)):
@@ -399,7 +458,11 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
 
 @functools.cache
 def object_velocity_kernel(storage, compute, shards: int):
-    """Returns a kernel writing each object's centre-of-mass velocity; dim = objects of a shard.
+    """Returns a kernel writing each object's rigid motion; dim = objects of a shard.
+
+    Writes the centre-of-mass velocity, the angular velocity ω = I⁻¹ L, the
+    centre of mass and I⁻¹ (about the centre of mass, of the positions as
+    they are now; local to the object's origin for float32 storage).
 
     Only objects with pairs this substep (``object_count``) are visited.
     """
@@ -407,6 +470,7 @@ def object_velocity_kernel(storage, compute, shards: int):
     t = types_for(compute)
     scalar = compute
     vec3 = t.vec3
+    mat33 = t.mat33
     pair_count = pair_count_func(compute, shards)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -415,18 +479,43 @@ def object_velocity_kernel(storage, compute, shards: int):
         vertex_mass: wp.array(dtype=st.scalar),
         object_offset: int,
         object_count: wp.array2d(dtype=scalar),
+        x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
         out: wp.array(dtype=vec3),
+        omega: wp.array(dtype=vec3),
+        com: wp.array(dtype=vec3),
+        inertia_inv: wp.array(dtype=mat33),
     ):
         o = wp.tid() + object_offset
         if pair_count(object_count, o) == scalar(0.0):
             return
+        start = object_vertex_start[o]
+        end = object_vertex_start[o + 1]
         m = scalar(0.0)
+        mx = vec3(scalar(0.0))
         p = vec3(scalar(0.0))
-        for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
+        for i in range(start, end):
             mi = scalar(vertex_mass[i])
             m += mi
+            mx += mi * vec3(x[i])
             p += mi * vec3(v[i])
-        out[o] = p / m
+        c = mx / m
+        V = p / m
+        # Angular momentum and inertia about the centre of mass, as they are now.
+        L = vec3(scalar(0.0))
+        inertia = mat33(scalar(0.0))
+        for i in range(start, end):
+            mi = scalar(vertex_mass[i])
+            r = vec3(x[i]) - c
+            L += mi * wp.cross(r, vec3(v[i]) - V)
+            inertia += mi * (wp.dot(r, r) * wp.identity(n=3, dtype=scalar) - wp.outer(r, r))
+        # A flat or needle-like object has a (nearly) singular inertia: regularised
+        # by a thousandth of its trace.
+        inertia += (scalar(1.0e-3) * wp.trace(inertia)) * wp.identity(n=3, dtype=scalar)
+        Iinv = wp.inverse(inertia)
+        out[o] = V
+        omega[o] = Iinv * L
+        com[o] = c
+        inertia_inv[o] = Iinv
 
     return object_velocity

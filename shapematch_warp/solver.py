@@ -217,6 +217,10 @@ class Solver:
             self._object_dv = wp.zeros((k, m.object_count), dtype=ct.vec3)
             self._object_n = wp.zeros((k, m.object_count), dtype=self._compute)
             self._object_velocity = wp.zeros(m.object_count, dtype=ct.vec3)
+            self._object_omega = wp.zeros(m.object_count, dtype=ct.vec3)
+            self._object_com = wp.zeros(m.object_count, dtype=ct.vec3)
+            self._object_inertia_inv = wp.zeros(m.object_count, dtype=ct.mat33)
+            self._object_dw = wp.zeros((k, m.object_count), dtype=ct.vec3)
             self._contacts = m.collisions
         self._velocity = object_velocity_kernel(m.scalar, self._compute, len(self.shards))
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
@@ -272,12 +276,14 @@ class Solver:
                     s(c.thickness), s(c.restitution), s(c.friction),
                     first, s(self.dt), s(self.bounce_speed), int(it == 1), self._bvh.id,
                     state.x, state.v, state.origin, lower, upper, center, frame, self._object_velocity,
-                    k, self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_n,
+                    self._object_omega, self._object_com, self._object_inertia_inv,
+                    k, self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_dw,
+                    self._object_n,
                 ]  # fmt: skip
                 if it == 0:
                     vel = [
-                        m.object_vertex_start, m.vertex_mass, first, self._object_n, state.v,
-                        self._object_velocity,
+                        m.object_vertex_start, m.vertex_mass, first, self._object_n, state.x, state.v,
+                        self._object_velocity, self._object_omega, self._object_com, self._object_inertia_inv,
                     ]  # fmt: skip
                     velocity.append(
                         wp.launch(self._velocity, dim=count, inputs=vel, device=self.device, record_cmd=True)
@@ -293,7 +299,8 @@ class Solver:
                     s(self._ground[0]), s(self._ground[1]), s(self._ground[2]), m.colliders,
                     first, s(self.dt), s(self.bounce_speed), int(it == CONTACT_ITERATIONS),
                     m.object_vertex_start,
-                    self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_n,
+                    self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_dw,
+                    self._object_n, self._object_com,
                     state.x, state.v, state.origin,
                 ]  # fmt: skip
                 apply.append(
@@ -320,6 +327,7 @@ class Solver:
             run(lambda launch: launch.launch(), collide)
             run(lambda launch: launch.launch(), apply)
             self._object_dv.zero_()
+            self._object_dw.zero_()
         t2 = time.perf_counter()
         self.phase_seconds["step"] += t1 - t0
         self.phase_seconds["contacts"] += t2 - t1

@@ -116,10 +116,10 @@ def _settle_and_measure(model, substeps: int, threads: int | None = None):
     [
         _known(
             2,
-            "at 2 substeps the stack stays a stack (no penetration) but its top box slides: creep 30 mm "
-            "in the third second, vmax 0.053, centres up to 0.034 m/s. At 2 substeps k h^2 saturates at 1, "
-            "and each contact face is dented ~10 mm every substep (one substep's fall: 0.7 mm), undone by "
-            "the next fit",
+            "at 2 substeps the stack stays a stack (no penetration) but it leans and creeps 16 mm in the "
+            "third second (vmax 0.062, centres up to 0.019 m/s). At 2 substeps k h^2 saturates at 1, and "
+            "each contact face is dented ~10 mm every substep (one substep's fall: 0.7 mm), undone by the "
+            "next fit",
         ),
         16,
     ],
@@ -150,13 +150,13 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but it creeps 71 mm in the third second (centres up to "
-            "0.10 m/s, vertices 0.20 m/s)",
+            "the pile stays apart and inside its box, but it creeps 7.9 mm in the third second (centres up "
+            "to 0.009 m/s) and its soft spheres wobble (vmax 0.20 m/s)",
         ),
         _known(
             16,
-            "the pile stays apart and inside its box, but one sphere still rolls (creep 15 mm in the third "
-            "second, centres up to 0.013 m/s) and the soft spheres wobble (vmax 0.059 m/s)",
+            "the pile stays apart and inside its box, but it creeps 11.6 mm in the third second (centres up "
+            "to 0.009 m/s) and its soft spheres wobble (vmax 0.125 m/s)",
         ),
     ],
 )
