@@ -460,9 +460,10 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
 def object_velocity_kernel(storage, compute, shards: int):
     """Returns a kernel writing each object's rigid motion; dim = objects of a shard.
 
-    Writes the centre-of-mass velocity, the angular velocity ω = I⁻¹ L, the
-    centre of mass and I⁻¹ (about the centre of mass, of the positions as
-    they are now; local to the object's origin for float32 storage).
+    Writes the centre-of-mass velocity, the angular velocity ω = I⁻¹ L and
+    the centre of mass (of the positions as they are now; local to the
+    object's origin for float32 storage); with ``full``, first I⁻¹ (about the
+    centre of mass; the relaxation's later passes reuse it).
 
     Only objects with pairs this substep (``object_count``) are visited.
     """
@@ -479,6 +480,7 @@ def object_velocity_kernel(storage, compute, shards: int):
         vertex_mass: wp.array(dtype=st.scalar),
         object_offset: int,
         object_count: wp.array2d(dtype=scalar),
+        full: int,
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
         out: wp.array(dtype=vec3),
@@ -491,28 +493,36 @@ def object_velocity_kernel(storage, compute, shards: int):
             return
         start = object_vertex_start[o]
         end = object_vertex_start[o + 1]
+        # One pass: the moments about the object's origin, then moved to its
+        # centre of mass (positions are offsets near the object in float32
+        # storage, so the shift loses few digits).
+        eye = wp.identity(n=3, dtype=scalar)
         m = scalar(0.0)
         mx = vec3(scalar(0.0))
         p = vec3(scalar(0.0))
+        L = vec3(scalar(0.0))
+        second = mat33(scalar(0.0))
         for i in range(start, end):
             mi = scalar(vertex_mass[i])
+            xi = vec3(x[i])
+            vi = vec3(v[i])
             m += mi
-            mx += mi * vec3(x[i])
-            p += mi * vec3(v[i])
+            mx += mi * xi
+            p += mi * vi
+            L += mi * wp.cross(xi, vi)
+            if full != 0:
+                second += mi * wp.outer(xi, xi)
         c = mx / m
         V = p / m
-        # Angular momentum and inertia about the centre of mass, as they are now.
-        L = vec3(scalar(0.0))
-        inertia = mat33(scalar(0.0))
-        for i in range(start, end):
-            mi = scalar(vertex_mass[i])
-            r = vec3(x[i]) - c
-            L += mi * wp.cross(r, vec3(v[i]) - V)
-            inertia += mi * (wp.dot(r, r) * wp.identity(n=3, dtype=scalar) - wp.outer(r, r))
-        # A flat or needle-like object has a (nearly) singular inertia: regularised
-        # by a thousandth of its trace.
-        inertia += (scalar(1.0e-3) * wp.trace(inertia)) * wp.identity(n=3, dtype=scalar)
-        Iinv = wp.inverse(inertia)
+        L = L - m * wp.cross(c, V)  # about the centre of mass
+        Iinv = inertia_inv[o]
+        if full != 0:
+            # I = Σ m (|r|² E - r rᵀ) with r = x - c; regularised by 1e-6 of its
+            # trace (only a needle of collinear vertices would need it).
+            S = second - m * wp.outer(c, c)
+            inertia = wp.trace(S) * eye - S
+            inertia += (scalar(1.0e-6) * wp.trace(inertia)) * eye
+            Iinv = wp.inverse(inertia)
         out[o] = V
         omega[o] = Iinv * L
         com[o] = c

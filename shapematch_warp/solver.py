@@ -32,9 +32,10 @@ from .model import Model, State
 # SVD ~ 1.5 µs against ~12 ns per vertex).
 _OBJECT_COST_IN_VERTICES = 100
 # Relaxation iterations of the object-object contacts per substep (Jacobi, see
-# kernels/collide.py). Measured with the contact reach and the two-sided normal:
-# head-on spheres pass at 2-4; 3 and 4 bring the 16-substep stack's vmax from 0.040
-# to 0.024 / 0.013 m/s but cost one narrow-phase pass each, and 2 already passes.
+# kernels/collide.py). Measured with the rigid-body contact impulses: head-on
+# spheres pass at 2-4; 4 bring the 16-substep sphere pile's vmax from 0.03-0.13
+# to 0.01-0.06 m/s (4 seeds), but its creep stays 4-11 mm in the third second
+# and the 2-substep cases gain nothing, for two more narrow-phase passes.
 CONTACT_ITERATIONS = 2
 
 
@@ -258,16 +259,16 @@ class Solver:
             self._launches[key] = launches = [launches, state, contact]
         return launches[0]
 
-    def _contact_launches(self, state: State) -> tuple[list, list, list]:
+    def _contact_launches(self, state: State) -> tuple[list, list]:
         """Recorded launches of every shard, bound to ``state``.
 
-        Returns (object velocities, count pass, [(narrow phase, apply)] per relaxation iteration).
+        Returns (count pass, [(object motions, narrow phase, apply)] per relaxation iteration).
         """
         m, s, c = self.model, self._compute, self._contacts
         lower, upper, center, frame = self._frame_out
-        velocity, count_pass, iterations = [], [], []
+        count_pass, iterations = [], []
         for it in range(CONTACT_ITERATIONS + 1):
-            collide, apply = [], []
+            velocity, collide, apply = [], [], []
             for k, (first, count) in enumerate(self.shards):
                 inputs = [
                     m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
@@ -281,17 +282,20 @@ class Solver:
                     self._object_n,
                 ]  # fmt: skip
                 if it == 0:
-                    vel = [
-                        m.object_vertex_start, m.vertex_mass, first, self._object_n, state.x, state.v,
-                        self._object_velocity, self._object_omega, self._object_com, self._object_inertia_inv,
-                    ]  # fmt: skip
-                    velocity.append(
-                        wp.launch(self._velocity, dim=count, inputs=vel, device=self.device, record_cmd=True)
-                    )
                     count_pass.append(
                         wp.launch(self._count, dim=count, inputs=inputs, device=self.device, record_cmd=True)
                     )
                     continue
+                # The objects' motions afresh each iteration (the last one's exchange moved
+                # them); their inertia once per substep.
+                vel = [
+                    m.object_vertex_start, m.vertex_mass, first, self._object_n, int(it == 1),
+                    state.x, state.v,
+                    self._object_velocity, self._object_omega, self._object_com, self._object_inertia_inv,
+                ]  # fmt: skip
+                velocity.append(
+                    wp.launch(self._velocity, dim=count, inputs=vel, device=self.device, record_cmd=True)
+                )
                 collide.append(
                     wp.launch(self._collide, dim=count, inputs=inputs, device=self.device, record_cmd=True)
                 )
@@ -307,13 +311,13 @@ class Solver:
                     wp.launch(self._apply, dim=count, inputs=inputs, device=self.device, record_cmd=True)
                 )
             if it > 0:
-                iterations.append((collide, apply))
-        return velocity, count_pass, iterations
+                iterations.append((velocity, collide, apply))
+        return count_pass, iterations
 
     def _substep_with_contacts(self, state: State) -> None:
         steps = self._shard_launches(state)
         key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
-        velocity, count_pass, iterations = self._launches[key][2]
+        count_pass, iterations = self._launches[key][2]
         run = self._run_shards
         t0 = time.perf_counter()
         run(lambda launch: launch.launch(), steps)
@@ -321,8 +325,7 @@ class Solver:
         self._bvh.refit()
         self._object_n.zero_()
         run(lambda launch: launch.launch(), count_pass)
-        for collide, apply in iterations:
-            # The objects' velocities afresh: the last iteration's exchange moved them.
+        for velocity, collide, apply in iterations:
             run(lambda launch: launch.launch(), velocity)
             run(lambda launch: launch.launch(), collide)
             run(lambda launch: launch.launch(), apply)

@@ -116,8 +116,8 @@ def _settle_and_measure(model, substeps: int, threads: int | None = None):
     [
         _known(
             2,
-            "at 2 substeps the stack stays a stack (no penetration) but it leans and creeps 16 mm in the "
-            "third second (vmax 0.062, centres up to 0.019 m/s). At 2 substeps k h^2 saturates at 1, and "
+            "at 2 substeps the stack stays a stack (no penetration) but it leans and creeps 17 mm in the "
+            "third second (vmax 0.060, centres up to 0.020 m/s). At 2 substeps k h^2 saturates at 1, and "
             "each contact face is dented ~10 mm every substep (one substep's fall: 0.7 mm), undone by the "
             "next fit",
         ),
@@ -150,13 +150,13 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but it creeps 7.9 mm in the third second (centres up "
-            "to 0.009 m/s) and its soft spheres wobble (vmax 0.20 m/s)",
+            "the pile stays apart and inside its box, but it creeps 6.4 mm in the third second (centres up "
+            "to 0.009 m/s) and its soft spheres wobble (vmax 0.22 m/s)",
         ),
         _known(
             16,
-            "the pile stays apart and inside its box, but it creeps 11.6 mm in the third second (centres up "
-            "to 0.009 m/s) and its soft spheres wobble (vmax 0.125 m/s)",
+            "the pile stays apart and inside its box, but it creeps 9.5 mm in the third second (centres up "
+            "to 0.024 m/s) and its soft spheres wobble (vmax 0.10 m/s)",
         ),
     ],
 )
@@ -193,3 +193,48 @@ def test_pile_of_spheres_comes_to_rest(substeps):
     # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
     assert np.abs(x2 - x1).max() < 5e-3, np.abs(x2 - x1).max()
     assert np.abs(v).max() < 0.05, np.abs(v).max()
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_object_motion_matches_numpy(precision):
+    # The rigid motion the object-level contact response works with: centre of
+    # mass, its velocity, ω = I⁻¹ L and I⁻¹, against NumPy, for a box spinning
+    # away from the origin (float32 keeps offsets from a float64 origin).
+    from shapematch_warp.kernels.collide import object_velocity_kernel
+
+    box = make_primitive("box", extents=[0.5, 0.3, 0.15], subdivisions=1)
+    b = ModelBuilder()
+    b.set_collisions(thickness=THICKNESS)
+    b.add_object(box.vertices, box.faces, Material(model="linear"), position=(30.0, -20.0, 5.0),
+                 rotation=(0.9, 0.1, -0.3, 0.2))  # fmt: skip
+    model = b.finalize("cpu", precision=precision)
+    state = model.state()
+    m = model.vertex_mass.numpy().astype(np.float64)
+    x = state.positions()
+    c = m @ x / m.sum()
+    V, w = np.array([0.3, -1.2, 2.0]), np.array([4.0, -1.5, 0.7])
+    state.v.assign((V + np.cross(w, x - c)).astype(state.v.numpy().dtype))
+    r = x - c
+    inertia = np.einsum(
+        "i,ijk->jk", m, np.einsum("ij,ij->i", r, r)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :]
+    )
+
+    kernel = object_velocity_kernel(model.scalar, wp.float64, 1)
+    out = [wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d),
+           wp.zeros(1, dtype=wp.mat33d)]  # fmt: skip
+    count = wp.ones((1, 1), dtype=wp.float64)
+    wp.launch(
+        kernel,
+        dim=1,
+        inputs=[model.object_vertex_start, model.vertex_mass, 0, count, 1, state.x, state.v, *out],
+    )
+    got_v, got_w, got_c, got_iinv = (a.numpy()[0] for a in out)
+    com = got_c + (state.origin.numpy()[0] if precision == "float32" else 0.0)
+    # The kernel regularises I by 1e-6 of its trace: ω is the rigid one to 1e-5.
+    reg = inertia + 1e-6 * np.trace(inertia) * np.eye(3)
+    tol = 1e-5 if precision == "float32" else 1e-9
+    np.testing.assert_allclose(com, c, atol=tol * 40)
+    np.testing.assert_allclose(got_v, V, atol=tol * 10)
+    np.testing.assert_allclose(got_iinv @ reg, np.eye(3), atol=tol)
+    np.testing.assert_allclose(got_w, np.linalg.solve(reg, inertia @ w), rtol=tol * 10)
+    np.testing.assert_allclose(got_w, w, rtol=1e-5)
