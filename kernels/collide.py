@@ -95,7 +95,6 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     ~1 m/s into the contact every substep, and the stack kept vmax 0.040 m/s
     and crept 1.5 mm a second; against the actual surface, 0.010 m/s and 0.3 mm.
 
-
     - normal: B's normal at i blended with the opposite of A's own rest
       normal at i (weight :data:`TWO_SIDED`). Where a rim meets a rim (a
       stack of boxes), B's normal there points sideways and the rims slip
@@ -111,10 +110,9 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       the approach stopped (below) times h: at rest the gap is held at the
       thickness by stopping the approach, with next to no push-out, and a
       bound by the push-out alone let the contact slide (the stack of 5
-      boxes at 2 substeps: creep 51 mm in the third second, 30 mm with
-      this bound). The
-      push-out writes no velocity: recovering an overlap must not become a
-      bounce;
+      boxes at 2 substeps: creep 51 mm in the third second, 30 mm with this
+      bound). The push-out writes no velocity: recovering an overlap must
+      not become a bounce;
     - object velocity (``object_dv``, ``object_dw``): the objects as rigid
       bodies (centre-of-mass velocity V, angular velocity ω = I⁻¹ L, from
       :func:`object_velocity_kernel`). Their approach at the contact point,
@@ -298,13 +296,11 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     gap = wp.max(scalar(0.0), phi - thickness) / h
                                     vrel = vec3(v[i]) - vec3(v[j])
                                     vn = wp.dot(vrel, n)
-                                    # Velocity: the objects' approach (their centres'
-                                    # velocities) is stopped between the objects as
-                                    # wholes, what is left of the vertices' approach
+                                    # Velocity: the approach of the objects' rigid motions
+                                    # at the contact point is stopped between the objects
+                                    # (below), what is left of the vertices' approach
                                     # between the two vertices (all of it, or beyond the
                                     # thickness all that would cross it).
-                                    # The objects' rigid velocities at the contact point
-                                    # (centre of mass velocity and angular velocity).
                                     ra = vec3(x[i]) - object_com[a]
                                     rb = p - object_com[b]
                                     if wp.static(local):
