@@ -6,7 +6,7 @@ bounds and frame, see ``StepFeatures.collisions``):
 1. a ``wp.Bvh`` over the objects' bounds, refitted once per substep, finds
    the objects whose bounds overlap (cost grows with the touching pairs, not
    with the square of the object count);
-2. :func:`object_velocity_kernel` writes each object's rigid motion
+2. :func:`object_motion_kernel` writes each object's rigid motion
    (centre of mass, its velocity, angular velocity and inverse inertia),
    then :func:`collide_kernel`, one thread per object A: for each
    overlapping object B, every vertex of A inside B's bounds is mapped into
@@ -115,7 +115,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       not become a bounce;
     - object velocity (``object_dv``, ``object_dw``): the objects as rigid
       bodies (centre-of-mass velocity V, angular velocity ω = I⁻¹ L, from
-      :func:`object_velocity_kernel`). Their approach at the contact point,
+      :func:`object_motion_kernel`). Their approach at the contact point,
       (V_A + ω_A × r_A - V_B - ω_B × r_B) · n, is stopped (or, faster than
       the bounce speed in the ``first`` iteration, reflected with the
       restitution) by an impulse through the point, with the rigid bodies'
@@ -145,6 +145,14 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     vec3, mat33 = t.vec3, t.mat33
     sample = sdf_funcs(scalar)
     pair_count = pair_count_func(compute, shards)
+
+    @wp.func
+    def inverse_mass_along(wa: scalar, wb: scalar, Ia: mat33, Ib: mat33, ra: vec3, rb: vec3, d: vec3):
+        # The two rigid bodies' inverse mass at the contact point along d (the
+        # velocity change there per unit impulse, with the turns it causes).
+        ka = wp.cross(ra, d)
+        kb = wp.cross(rb, d)
+        return wa + wb + wp.dot(ka, Ia * ka) + wp.dot(kb, Ib * kb)
 
     @wp.kernel(enable_backward=False, module="unique")
     def collide_objects(
@@ -337,17 +345,13 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                         wb = scalar(1.0) / scalar(object_mass[b])
                                         Ia = object_inertia_inv[a]
                                         Ib = object_inertia_inv[b]
-                                        ka = wp.cross(ra, n)
-                                        kb = wp.cross(rb, n)
-                                        lam = dVn / (wa + wb + wp.dot(ka, Ia * ka) + wp.dot(kb, Ib * kb))
+                                        lam = dVn / inverse_mass_along(wa, wb, Ia, Ib, ra, rb, n)
                                         J = lam * n
                                         ut = u - Vn * n
                                         lu = wp.length(ut)
                                         if lu > scalar(0.0):
                                             tdir = ut / lu
-                                            ta = wp.cross(ra, tdir)
-                                            tb = wp.cross(rb, tdir)
-                                            kt = wa + wb + wp.dot(ta, Ia * ta) + wp.dot(tb, Ib * tb)
+                                            kt = inverse_mass_along(wa, wb, Ia, Ib, ra, rb, tdir)
                                             J = J - wp.min(lu / kt, friction * lam) * tdir
                                         J = J * (scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb)))
                                         wp.atomic_add(object_dv, shard, a, wa * J)
@@ -401,7 +405,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         object_dv: wp.array2d(dtype=vec3),
         object_dw: wp.array2d(dtype=vec3),
         object_count: wp.array2d(dtype=scalar),
-        # The objects' centres of mass (object_velocity_kernel):
+        # The objects' centres of mass (object_motion_kernel):
         object_com: wp.array(dtype=vec3),
         # State in/out:
         x: wp.array(dtype=st.vec3),
@@ -453,7 +457,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
 
 
 @functools.cache
-def object_velocity_kernel(storage, compute, shards: int):
+def object_motion_kernel(storage, compute, shards: int):
     """Returns a kernel writing each object's rigid motion; dim = objects of a shard.
 
     Writes the centre-of-mass velocity, the angular velocity ω = I⁻¹ L and
@@ -471,7 +475,7 @@ def object_velocity_kernel(storage, compute, shards: int):
     pair_count = pair_count_func(compute, shards)
 
     @wp.kernel(enable_backward=False, module="unique")
-    def object_velocity(
+    def object_motion(
         object_vertex_start: wp.array(dtype=wp.int32),
         vertex_mass: wp.array(dtype=st.scalar),
         object_offset: int,
@@ -479,7 +483,7 @@ def object_velocity_kernel(storage, compute, shards: int):
         full: int,
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
-        out: wp.array(dtype=vec3),
+        velocity: wp.array(dtype=vec3),
         omega: wp.array(dtype=vec3),
         com: wp.array(dtype=vec3),
         inertia_inv: wp.array(dtype=mat33),
@@ -519,9 +523,9 @@ def object_velocity_kernel(storage, compute, shards: int):
             inertia = wp.trace(S) * eye - S
             inertia += (scalar(1.0e-6) * wp.trace(inertia)) * eye
             Iinv = wp.inverse(inertia)
-        out[o] = V
+        velocity[o] = V
         omega[o] = Iinv * L
         com[o] = c
         inertia_inv[o] = Iinv
 
-    return object_velocity
+    return object_motion

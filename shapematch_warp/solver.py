@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .kernels.collide import apply_kernel, collide_kernel, object_velocity_kernel
+from .kernels.collide import apply_kernel, collide_kernel, object_motion_kernel
 from .kernels.polar import POLAR_METHODS
 from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
 from .kernels.types import types_for
@@ -183,7 +183,7 @@ class Solver:
             wp.load_module(self._collide.module, device=self.device)
             wp.load_module(self._count.module, device=self.device)
             wp.load_module(self._apply.module, device=self.device)
-            wp.load_module(self._velocity.module, device=self.device)
+            wp.load_module(self._motion.module, device=self.device)
 
     def _setup_contacts(self) -> None:
         """Object-object contact buffers, the broad-phase BVH and kernels (collisions only)."""
@@ -223,7 +223,7 @@ class Solver:
             self._object_inertia_inv = wp.zeros(m.object_count, dtype=ct.mat33)
             self._object_dw = wp.zeros((k, m.object_count), dtype=ct.vec3)
             self._contacts = m.collisions
-        self._velocity = object_velocity_kernel(m.scalar, self._compute, len(self.shards))
+        self._motion = object_motion_kernel(m.scalar, self._compute, len(self.shards))
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
         self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
         self._apply = apply_kernel(
@@ -268,7 +268,7 @@ class Solver:
         lower, upper, center, frame = self._frame_out
         count_pass, iterations = [], []
         for it in range(CONTACT_ITERATIONS + 1):
-            velocity, collide, apply = [], [], []
+            motion, collide, apply = [], [], []
             for k, (first, count) in enumerate(self.shards):
                 inputs = [
                     m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
@@ -288,13 +288,13 @@ class Solver:
                     continue
                 # The objects' motions afresh each iteration (the last one's exchange moved
                 # them); their inertia once per substep.
-                vel = [
+                per_object = [
                     m.object_vertex_start, m.vertex_mass, first, self._object_n, int(it == 1),
                     state.x, state.v,
                     self._object_velocity, self._object_omega, self._object_com, self._object_inertia_inv,
                 ]  # fmt: skip
-                velocity.append(
-                    wp.launch(self._velocity, dim=count, inputs=vel, device=self.device, record_cmd=True)
+                motion.append(
+                    wp.launch(self._motion, dim=count, inputs=per_object, device=self.device, record_cmd=True)
                 )
                 collide.append(
                     wp.launch(self._collide, dim=count, inputs=inputs, device=self.device, record_cmd=True)
@@ -311,7 +311,7 @@ class Solver:
                     wp.launch(self._apply, dim=count, inputs=inputs, device=self.device, record_cmd=True)
                 )
             if it > 0:
-                iterations.append((velocity, collide, apply))
+                iterations.append((motion, collide, apply))
         return count_pass, iterations
 
     def _substep_with_contacts(self, state: State) -> None:
@@ -325,8 +325,8 @@ class Solver:
         self._bvh.refit()
         self._object_n.zero_()
         run(lambda launch: launch.launch(), count_pass)
-        for velocity, collide, apply in iterations:
-            run(lambda launch: launch.launch(), velocity)
+        for motion, collide, apply in iterations:
+            run(lambda launch: launch.launch(), motion)
             run(lambda launch: launch.launch(), collide)
             run(lambda launch: launch.launch(), apply)
             self._object_dv.zero_()

@@ -200,7 +200,7 @@ def test_object_motion_matches_numpy(precision):
     # The rigid motion the object-level contact response works with: centre of
     # mass, its velocity, ω = I⁻¹ L and I⁻¹, against NumPy, for a box spinning
     # away from the origin (float32 keeps offsets from a float64 origin).
-    from shapematch_warp.kernels.collide import object_velocity_kernel
+    from shapematch_warp.kernels.collide import object_motion_kernel
 
     box = make_primitive("box", extents=[0.5, 0.3, 0.15], subdivisions=1)
     b = ModelBuilder()
@@ -219,7 +219,7 @@ def test_object_motion_matches_numpy(precision):
         "i,ijk->jk", m, np.einsum("ij,ij->i", r, r)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :]
     )
 
-    kernel = object_velocity_kernel(model.scalar, wp.float64, 1)
+    kernel = object_motion_kernel(model.scalar, wp.float64, 1)
     out = [wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d),
            wp.zeros(1, dtype=wp.mat33d)]  # fmt: skip
     count = wp.ones((1, 1), dtype=wp.float64)

@@ -14,7 +14,7 @@ from multiprocessing import get_context
 
 import warp as wp
 
-from shapematch_warp.kernels.collide import apply_kernel, collide_kernel, object_velocity_kernel
+from shapematch_warp.kernels.collide import apply_kernel, collide_kernel, object_motion_kernel
 from shapematch_warp.kernels.shape_match import (
     FEATURE_FLAGS,
     all_step_features,
@@ -45,7 +45,7 @@ def _compile_chunk(jobs) -> list[str]:
         elif kind == "apply":
             kernel = apply_kernel(scalar, wp.float64, 2, bool(index), bool(index))
         elif kind == "velocity":
-            kernel = object_velocity_kernel(scalar, wp.float64, 2)
+            kernel = object_motion_kernel(scalar, wp.float64, 2)
         else:
             kernel = step_kernel(scalar, variants[index])
         paths = wp.compile_aot_module(kernel.module, arch=ARCHS, module_dir=_aot_dir())
