@@ -398,7 +398,8 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         bounce_speed: scalar,
         last: int,
         object_vertex_start: wp.array(dtype=wp.int32),
-        # Buffers of every shard, [shards, V] (read, then cleared) and [shards, O] (read):
+        # Buffers of every shard, [shards, V] and [shards, O]: the corrections are read, then
+        # cleared; the counts are read (the vertices' cleared in the last iteration):
         dx: wp.array2d(dtype=vec3),
         dv: wp.array2d(dtype=vec3),
         count: wp.array2d(dtype=scalar),
@@ -418,11 +419,15 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         o = wp.tid() + object_offset
         if pair_count(object_count, o) == scalar(0.0):
             return
+        # The object's rows of the buffers are read, then cleared for the next
+        # iteration (only this thread reads them).
         dV = vec3(scalar(0.0))
         dW = vec3(scalar(0.0))
         for k in range(wp.static(shards)):
             dV += object_dv[k, o]
             dW += object_dw[k, o]
+            object_dv[k, o] = vec3(scalar(0.0))
+            object_dw[k, o] = vec3(scalar(0.0))
         com = object_com[o]
         start = object_vertex_start[o]
         end = object_vertex_start[o + 1]

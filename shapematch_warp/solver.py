@@ -329,8 +329,6 @@ class Solver:
             run(lambda launch: launch.launch(), motion)
             run(lambda launch: launch.launch(), collide)
             run(lambda launch: launch.launch(), apply)
-            self._object_dv.zero_()
-            self._object_dw.zero_()
         t2 = time.perf_counter()
         self.phase_seconds["step"] += t1 - t0
         self.phase_seconds["contacts"] += t2 - t1
