@@ -76,6 +76,11 @@ class StepFeatures:
             substep, a steady push that nothing pulls back.
         diagnostics: write per-group centroid, A_pq, rotation, goal map and
             per-vertex goals (for tests and tools; off in production).
+        rebase: with float32 storage, move an object's origin when its first
+            vertex is far from it (see REBASE_DISTANCE). Off for the
+            projections of a collision substep (``kernels/project.py``), which
+            moves the origins in its prediction instead, so that the
+            substep-start positions stay in the frame of the current ones.
     """
 
     linear: bool = True
@@ -90,6 +95,7 @@ class StepFeatures:
     plasticity: bool = False
     accumulate64: bool = True
     diagnostics: bool = False
+    rebase: bool = True
 
 
 @functools.cache
@@ -591,7 +597,7 @@ def step_kernel(scalar, features: StepFeatures):
                         lo = wp.min(lo, xn)
                         hi = wp.max(hi, xn)
         shift = vec3(scalar(0.0))
-        if wp.static(local):
+        if wp.static(local and f.rebase):
             # Keep the origin near the object: move it to the first vertex
             # once that is more than REBASE_DISTANCE radii away.
             first = vec3(x[start])

@@ -20,6 +20,9 @@ from .kernels.types import MODEL_NAMES, MODEL_QUADRATIC, types_for
 from .model import Collider, Collisions, Ground, Model
 
 PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
+# Most projections per collision substep (Collisions.iterations): each costs
+# about one more substep without contacts and one more narrow phase.
+MAX_CONTACT_PROJECTIONS = 16
 
 # Eigenvalues of A_qq (and Ã_qq) below this fraction of the largest are
 # treated as zero: a planar, collinear or box-corner rest shape has no extent
@@ -469,7 +472,12 @@ class ModelBuilder:
         self.ground = Ground(float(height), float(restitution), float(friction))
 
     def set_collisions(
-        self, thickness: float = 0.01, restitution: float = 0.2, friction: float = 0.5, resolution: int = 32
+        self,
+        thickness: float = 0.01,
+        restitution: float = 0.2,
+        friction: float = 0.5,
+        resolution: int = 32,
+        iterations: int = 2,
     ) -> None:
         """Makes objects collide with each other (see :class:`Collisions`; closed meshes)."""
         if not (math.isfinite(thickness) and thickness >= 0.0):
@@ -480,7 +488,13 @@ class ModelBuilder:
             raise ValueError(f"collision friction must be finite and >= 0, got {friction}")
         if int(resolution) != resolution or not (4 <= resolution <= 256):
             raise ValueError(f"collision resolution must be an integer in [4, 256], got {resolution}")
-        self.collisions = Collisions(float(thickness), float(restitution), float(friction), int(resolution))
+        if int(iterations) != iterations or not (1 <= iterations <= MAX_CONTACT_PROJECTIONS):
+            raise ValueError(
+                f"collision iterations must be an integer in [1, {MAX_CONTACT_PROJECTIONS}], got {iterations}"
+            )
+        self.collisions = Collisions(
+            float(thickness), float(restitution), float(friction), int(resolution), int(iterations)
+        )
 
     def _add_collider(self, collider: Collider) -> int:
         if not (0.0 <= collider.restitution <= 1.0):

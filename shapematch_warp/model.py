@@ -42,12 +42,17 @@ class Collisions:
         restitution: normal velocity kept after a bounce, in [0, 1].
         friction: Coulomb coefficient, >= 0.
         resolution: signed distance grid nodes along a rest mesh's longest axis.
+        iterations: projections per substep: each matches the shapes to the
+            positions and then resolves the contacts again
+            (``kernels/project.py``). 1 is the cheapest; 2 lets a stack of
+            stiff boxes rest at 2 substeps per frame.
     """
 
     thickness: float = 0.01
     restitution: float = 0.2
     friction: float = 0.5
     resolution: int = 32
+    iterations: int = 2
 
 
 @dataclass

@@ -103,7 +103,7 @@ MAX_OBJECTS = 1_000_000
 _MISSING = object()
 
 _TOP_KEYS = ("simulation", "ground", "collisions", "colliders", "objects")
-_COLLISIONS_KEYS = ("thickness", "restitution", "friction", "resolution")
+_COLLISIONS_KEYS = ("thickness", "restitution", "friction", "resolution", "iterations")
 _COLLIDER_KEYS = {
     "plane": ("point", "normal"),
     "sphere": ("center", "radius"),
@@ -271,7 +271,7 @@ class Scene:
             builder.set_ground(g.height, g.restitution, g.friction)
         if self.collisions is not None:
             c = self.collisions
-            builder.set_collisions(c.thickness, c.restitution, c.friction, c.resolution)
+            builder.set_collisions(c.thickness, c.restitution, c.friction, c.resolution, c.iterations)
         add = {
             "plane": builder.add_plane,
             "sphere": builder.add_sphere_collider,
@@ -613,6 +613,7 @@ class _Reader:
             restitution=t.number("restitution", d.restitution, ge=0.0, le=1.0),
             friction=t.number("friction", d.friction, ge=0.0),
             resolution=t.integer("resolution", d.resolution, ge=4),
+            iterations=t.integer("iterations", d.iterations, ge=1),
         )
 
     def colliders(self, entries: Any) -> list[ColliderSpec]:

@@ -2,15 +2,19 @@
 
 On Warp's CPU device a launch runs on one thread, so the batch is split
 into contiguous shards of objects of about equal cost, and each shard is
-launched from its own Python thread (the native call drops the GIL). Objects
-do not interact, so shards only meet at the end of :meth:`Solver.advance`.
-Each shard's substeps are captured once per state as a graph (CPU graphs
-replay in C++; on CUDA one CUDA graph), so a frame costs one replay per
-shard, not one Python launch per substep.
+launched from its own Python thread (the native call drops the GIL).
+Without object-object contacts objects do not interact, so shards only meet
+at the end of :meth:`Solver.advance`: each shard's substeps are captured
+once per state as a graph (CPU graphs replay in C++; on CUDA one CUDA
+graph), so a frame costs one replay per shard, not one Python launch per
+substep. With contacts (``kernels/project.py``), the shards meet after each
+stage of a substep: prediction, then per projection the shape match, the
+velocity, the broad phase (refitted on the host) and the contact relaxation.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import os
@@ -23,6 +27,7 @@ import warp as wp
 
 from .kernels.collide import apply_kernel, collide_kernel, object_motion_kernel
 from .kernels.polar import POLAR_METHODS
+from .kernels.project import NO_BOUNCE, predict_kernel, velocity_kernel
 from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
 from .kernels.types import types_for
 from .model import Model, State
@@ -31,11 +36,12 @@ from .model import Model, State
 # goal map) is worth about this many vertices (measured: one float64-promoted
 # SVD ~ 1.5 µs against ~12 ns per vertex).
 _OBJECT_COST_IN_VERTICES = 100
-# Relaxation iterations of the object-object contacts per substep (Jacobi, see
-# kernels/collide.py). Measured with the rigid-body contact impulses: head-on
-# spheres pass at 2-4; 4 bring the 16-substep sphere pile's vmax from 0.03-0.13
-# to 0.01-0.06 m/s (4 seeds), but its creep stays 4-11 mm in the third second
-# and the 2-substep cases gain nothing, for two more narrow-phase passes.
+# Relaxation iterations of the object-object contacts per projection (Jacobi,
+# see kernels/collide.py; a substep makes Collisions.iterations projections).
+# Measured before the projections, with one Müller substep: head-on spheres
+# pass at 2-4; 4 brought the 16-substep sphere pile's vmax from 0.03-0.13
+# to 0.01-0.06 m/s (4 seeds), but its creep stayed 4-11 mm in the third
+# second and the 2-substep cases gained nothing, for two more narrow phases.
 CONTACT_ITERATIONS = 2
 
 
@@ -134,8 +140,19 @@ class Solver:
             polar_iterations=int(polar_iterations) if polar == "iterative" else 0,
             diagnostics=diagnostics,
         )
-        self.kernel = step_kernel(scalar, self.features)
         self._compute = compute_scalar(scalar, self.features)
+        # A collision substep predicts, then projects (kernels/project.py): its
+        # shape-matching kernel is a projection without ground or colliders
+        # (the prediction and velocity kernels apply them), and the origins
+        # move in the prediction only.
+        projecting = model.collisions is not None
+        self.iterations = model.collisions.iterations if projecting else 1
+        self.kernel = step_kernel(
+            scalar,
+            dataclasses.replace(self.features, ground=False, colliders=False, rebase=False)
+            if projecting
+            else self.features,
+        )
 
         # Material parameters at this step length: physical k and c become
         # the per-step alpha and velocity factor.
@@ -144,6 +161,11 @@ class Solver:
         alpha_raw = model.object_alpha_raw.numpy().astype(np.float64)
         alpha = np.where(np.isnan(alpha_raw), np.minimum(1.0, stiffness * h * h), alpha_raw)
         keep = np.exp(-model.object_damping.numpy().astype(np.float64) * h)
+        if projecting:
+            # Each of the substep's projections restores alpha_k, together
+            # 1 - (1 - alpha_k)^iterations = alpha (the material does not
+            # stiffen with the iterations).
+            alpha = 1.0 - (1.0 - alpha) ** (1.0 / self.iterations)
         with wp.ScopedDevice(self.device):
             self.object_alpha = wp.array(alpha, dtype=scalar)
             self.object_keep = wp.array(keep, dtype=scalar)
@@ -178,12 +200,8 @@ class Solver:
         self._graphs: dict[tuple, list] = {}
         self._setup_contacts()
         # Compile (or load from the kernel cache) now, before any thread launches.
-        wp.load_module(self.kernel.module, device=self.device)
-        if self._contacts is not None:
-            wp.load_module(self._collide.module, device=self.device)
-            wp.load_module(self._count.module, device=self.device)
-            wp.load_module(self._apply.module, device=self.device)
-            wp.load_module(self._motion.module, device=self.device)
+        for kernel in self.substep_kernels:
+            wp.load_module(kernel.module, device=self.device)
 
     def _setup_contacts(self) -> None:
         """Object-object contact buffers, the broad-phase BVH and kernels (collisions only)."""
@@ -222,13 +240,28 @@ class Solver:
             self._object_com = wp.zeros(m.object_count, dtype=ct.vec3)
             self._object_inertia_inv = wp.zeros(m.object_count, dtype=ct.mat33)
             self._object_dw = wp.zeros((k, m.object_count), dtype=ct.vec3)
+            self._x_old = wp.zeros(m.vertex_count, dtype=st.vec3)
+            self._v_extra = wp.zeros(m.vertex_count, dtype=ct.vec3)
+            self._projection_keep = wp.zeros(m.object_count, dtype=m.scalar)
             self._contacts = m.collisions
+        ground, colliders = m.ground is not None, len(m.collider_specs) > 0
+        self._predict = predict_kernel(m.scalar, self._compute, m.has_pins, ground, colliders)
+        self._velocity = velocity_kernel(m.scalar, self._compute, ground, colliders)
+        self._final_velocity = velocity_kernel(m.scalar, self._compute, False, False)
         self._motion = object_motion_kernel(m.scalar, self._compute, len(self.shards))
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
         self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
-        self._apply = apply_kernel(
-            m.scalar, self._compute, len(self.shards), m.ground is not None, len(m.collider_specs) > 0
-        )
+        self._apply = apply_kernel(m.scalar, self._compute, len(self.shards), ground, colliders)
+
+    @property
+    def substep_kernels(self) -> list:
+        """Every kernel a substep launches (the step kernel first)."""
+        if self._contacts is None:
+            return [self.kernel]
+        return [
+            self.kernel, self._predict, self._velocity, self._final_velocity, self._count, self._collide,
+            self._apply, self._motion,
+        ]  # fmt: skip
 
     def _shard_launches(self, state: State) -> list:
         """Recorded launches of every shard, bound to ``state``'s arrays (cached)."""
@@ -236,6 +269,12 @@ class Solver:
         launches = self._launches.get(key)
         if launches is None:
             m, d, s = self.model, self.diagnostics, self._compute
+            projecting = self._contacts is not None
+            # A collision substep's projections: no gravity, no damping, and h / iterations
+            # (positions move by alpha_k (g - x) whatever h; the plastic flow adds up to h).
+            gravity = (0.0, 0.0, 0.0) if projecting else m.gravity
+            keep = self._projection_keep if projecting else self.object_keep
+            h = self.dt / self.iterations
             launches = []
             for first, count in self.shards:
                 inputs = [
@@ -244,9 +283,9 @@ class Solver:
                     m.group_aqq_inv, m.group_aqq_inv_sqrt, m.group_aqq_inv_quad, m.group_quad_inv_size,
                     m.group_quad_mean,
                     m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count,
-                    types_for(s).vec3(*m.gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
+                    types_for(s).vec3(*gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
                     m.colliders,
-                    first, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed),
+                    first, s(h), self.object_alpha, keep, s(self.bounce_speed),
                     state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
                     self.vertex_goal_sum, *self._frame_out,
                     d.centroid, d.apq, d.rotation, d.transform, d.goal,
@@ -254,84 +293,114 @@ class Solver:
                 launches.append(
                     wp.launch(self.kernel, dim=count, inputs=inputs, device=self.device, record_cmd=True)
                 )
-            contact = self._contact_launches(state) if self._contacts is not None else None
+            contact = self._contact_launches(state) if projecting else None
             # Keep the state alive with its launches, so that its ids are not reused.
             self._launches[key] = launches = [launches, state, contact]
         return launches[0]
 
-    def _contact_launches(self, state: State) -> tuple[list, list]:
-        """Recorded launches of every shard, bound to ``state``.
+    def _contact_launches(self, state: State) -> dict:
+        """Recorded launches of every shard, bound to ``state``, of a collision substep's other stages.
 
-        Returns (count pass, [(object motions, narrow phase, apply)] per relaxation iteration).
+        Returns a dict: ``predict``, ``velocity`` (with the colliders), ``final``
+        (the velocity alone), each a list over the shards, and ``iterations``:
+        per projection, (count pass, [(object motions, narrow phase, apply)]
+        per relaxation iteration), each a list over the shards.
         """
         m, s, c = self.model, self._compute, self._contacts
         lower, upper, center, frame = self._frame_out
-        count_pass, iterations = [], []
-        for it in range(CONTACT_ITERATIONS + 1):
-            motion, collide, apply = [], [], []
-            for k, (first, count) in enumerate(self.shards):
-                inputs = [
-                    m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
-                    m.grid_offset, m.grid_distance, m.grid_nearest, m.object_mass, m.vertex_mass,
-                    m.vertex_pinned, m.vertex_rest,
-                    s(c.thickness), s(c.restitution), s(c.friction),
-                    first, s(self.dt), s(self.bounce_speed), int(it == 1), self._bvh.id,
-                    state.x, state.v, state.origin, lower, upper, center, frame, self._object_velocity,
-                    self._object_omega, self._object_com, self._object_inertia_inv,
-                    k, self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_dw,
-                    self._object_n,
-                ]  # fmt: skip
-                if it == 0:
-                    count_pass.append(
-                        wp.launch(self._count, dim=count, inputs=inputs, device=self.device, record_cmd=True)
-                    )
-                    continue
-                # The objects' motions afresh each iteration (the last one's exchange moved
-                # them); their inertia once per substep.
-                per_object = [
-                    m.object_vertex_start, m.vertex_mass, first, self._object_n, int(it == 1),
-                    state.x, state.v,
-                    self._object_velocity, self._object_omega, self._object_com, self._object_inertia_inv,
-                ]  # fmt: skip
-                motion.append(
-                    wp.launch(self._motion, dim=count, inputs=per_object, device=self.device, record_cmd=True)
-                )
-                collide.append(
-                    wp.launch(self._collide, dim=count, inputs=inputs, device=self.device, record_cmd=True)
-                )
-                inputs = [
-                    s(self._ground[0]), s(self._ground[1]), s(self._ground[2]), m.colliders,
-                    first, s(self.dt), s(self.bounce_speed), int(it == CONTACT_ITERATIONS),
-                    m.object_vertex_start,
-                    self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_dw,
-                    self._object_n, self._object_com,
-                    state.x, state.v, state.origin,
-                ]  # fmt: skip
-                apply.append(
-                    wp.launch(self._apply, dim=count, inputs=inputs, device=self.device, record_cmd=True)
-                )
-            if it > 0:
-                iterations.append((motion, collide, apply))
-        return count_pass, iterations
+        gh, ge, gf = (s(value) for value in self._ground)
+        launch = self._record
+        out = {"predict": [], "velocity": [], "final": [], "iterations": []}
+        for first, count in self.shards:
+            inputs = [
+                m.object_vertex_start, m.object_group_start, m.group_quad_inv_size, m.vertex_pinned,
+                types_for(s).vec3(*m.gravity), gh, ge, gf, m.colliders,
+                first, s(self.dt), self.object_keep, s(self.bounce_speed),
+                state.x, state.v, state.origin, self._x_old, self._v_extra,
+            ]  # fmt: skip
+            out["predict"].append(launch(self._predict, count, inputs))
+            inputs = [
+                m.object_vertex_start, gh, ge, gf, m.colliders, first, s(self.dt),
+                state.x, state.v, state.origin, self._x_old, self._v_extra,
+            ]  # fmt: skip
+            out["velocity"].append(launch(self._velocity, count, inputs))
+            out["final"].append(launch(self._final_velocity, count, inputs))
+        for projection in range(self.iterations):
+            count_pass, relaxation = [], []
+            for it in range(CONTACT_ITERATIONS + 1):
+                motion, collide, apply = [], [], []
+                for k, (first, count) in enumerate(self.shards):
+                    # Bounces only in the first relaxation of the first projection (the
+                    # approach they reflect is the prediction's).
+                    bounce = int(it == 1 and projection == 0)
+                    inputs = [
+                        m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
+                        m.grid_offset, m.grid_distance, m.grid_nearest, m.object_mass, m.vertex_mass,
+                        m.vertex_pinned, m.vertex_rest,
+                        s(c.thickness), s(c.restitution), s(c.friction),
+                        first, s(self.dt), s(self.bounce_speed), bounce, self._bvh.id,
+                        state.x, state.v, state.origin, lower, upper, center, frame, self._object_velocity,
+                        self._object_omega, self._object_com, self._object_inertia_inv,
+                        k, self._contact_dx, self._contact_dv, self._contact_n, self._object_dv,
+                        self._object_dw, self._object_n,
+                    ]  # fmt: skip
+                    if it == 0:
+                        count_pass.append(launch(self._count, count, inputs))
+                        continue
+                    # The objects' motions afresh each iteration (the last one's exchange moved
+                    # them); their inertia once per projection.
+                    per_object = [
+                        m.object_vertex_start, m.vertex_mass, first, self._object_n, int(it == 1),
+                        state.x, state.v,
+                        self._object_velocity, self._object_omega, self._object_com, self._object_inertia_inv,
+                    ]  # fmt: skip
+                    motion.append(launch(self._motion, count, per_object))
+                    collide.append(launch(self._collide, count, inputs))
+                    inputs = [
+                        gh, ge, gf, m.colliders,
+                        first, s(self.dt), s(NO_BOUNCE), int(it == CONTACT_ITERATIONS),
+                        m.object_vertex_start,
+                        self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_dw,
+                        self._object_n, self._object_com,
+                        state.x, state.v, state.origin,
+                    ]  # fmt: skip
+                    apply.append(launch(self._apply, count, inputs))
+                if it > 0:
+                    relaxation.append((motion, collide, apply))
+            out["iterations"].append((count_pass, relaxation))
+        return out
+
+    def _record(self, kernel, dim: int, inputs: list):
+        return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True)
 
     def _substep_with_contacts(self, state: State) -> None:
         steps = self._shard_launches(state)
         key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
-        count_pass, iterations = self._launches[key][2]
+        stages = self._launches[key][2]
         run = self._run_shards
+        go = self._go
+        contacts = 0.0
         t0 = time.perf_counter()
-        run(lambda launch: launch.launch(), steps)
-        t1 = time.perf_counter()
-        self._bvh.refit()
-        self._object_n.zero_()
-        run(lambda launch: launch.launch(), count_pass)
-        for motion, collide, apply in iterations:
-            run(lambda launch: launch.launch(), motion)
-            run(lambda launch: launch.launch(), collide)
-            run(lambda launch: launch.launch(), apply)
-        t2 = time.perf_counter()
-        self.phase_seconds["step"] += t1 - t0
-        self.phase_seconds["contacts"] += t2 - t1
+        run(go, stages["predict"])
+        for count_pass, relaxation in stages["iterations"]:
+            run(go, steps)
+            run(go, stages["velocity"])
+            t1 = time.perf_counter()
+            self._bvh.refit()
+            self._object_n.zero_()
+            run(go, count_pass)
+            for motion, collide, apply in relaxation:
+                run(go, motion)
+                run(go, collide)
+                run(go, apply)
+            contacts += time.perf_counter() - t1
+        run(go, stages["final"])
+        self.phase_seconds["step"] += (time.perf_counter() - t0) - contacts
+        self.phase_seconds["contacts"] += contacts
+
+    @staticmethod
+    def _go(launch) -> None:
+        launch.launch()
 
     def _run_shards(self, fn, items) -> None:
         if self._pool is None:

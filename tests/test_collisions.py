@@ -111,19 +111,7 @@ def _settle_and_measure(model, substeps: int, threads: int | None = None):
     return x1, state.positions(), state.v.numpy().astype(np.float64)
 
 
-@pytest.mark.parametrize(
-    "substeps",
-    [
-        _known(
-            2,
-            "at 2 substeps the stack stays a stack (no penetration) but it leans and creeps 17 mm in the "
-            "third second (vmax 0.060, centres up to 0.020 m/s). At 2 substeps k h^2 saturates at 1, and "
-            "each contact face is dented ~10 mm every substep (one substep's fall: 0.7 mm), undone by the "
-            "next fit",
-        ),
-        16,
-    ],
-)
+@pytest.mark.parametrize("substeps", [2, 16])
 def test_stack_of_boxes_comes_to_rest(substeps):
     box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
     b = ModelBuilder()
@@ -150,13 +138,13 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but it creeps 6.4 mm in the third second (centres up "
-            "to 0.009 m/s) and its soft spheres wobble (vmax 0.22 m/s)",
+            "the pile stays apart and inside its box, jitter-free (vmax 0.024 m/s), but still settling: "
+            "it creeps 29 mm in the third second (centres up to 0.013 m/s; rolling, also with friction 2)",
         ),
         _known(
             16,
-            "the pile stays apart and inside its box, but it creeps 9.5 mm in the third second (centres up "
-            "to 0.024 m/s) and its soft spheres wobble (vmax 0.10 m/s)",
+            "the pile stays apart and inside its box, jitter-free (vmax 0.009 m/s), but still settling: "
+            "it creeps 13 mm in the third second (centres up to 0.004 m/s)",
         ),
     ],
 )

@@ -40,6 +40,11 @@ FEATURE_CODE = {
 }
 
 
+def substep_source(solver) -> str:
+    """The generated C++ of every kernel a substep of ``solver`` launches."""
+    return "".join(kernel_source(k) for k in solver.substep_kernels)
+
+
 def kernel_source(kernel) -> str:
     """The C++ source Warp generated for ``kernel``'s module, without comments."""
     module = kernel.module
@@ -76,7 +81,7 @@ def bare_source():
     f = solver.features
     assert not (f.ground or f.pins or f.clusters or f.plasticity or f.quadratic or f.diagnostics)
     assert not (f.colliders or f.collisions)
-    yield kernel_source(solver.kernel)
+    yield substep_source(solver)
     solver.close()
 
 
@@ -99,7 +104,7 @@ def full_source():
     f = solver.features
     assert f.ground and f.pins and f.clusters and f.plasticity and f.quadratic and f.diagnostics
     assert f.colliders and f.collisions
-    yield kernel_source(solver.kernel)
+    yield substep_source(solver)
     solver.close()
 
 
@@ -138,7 +143,7 @@ def test_one_feature_brings_only_its_code(feature):
     b.add_object(BOX.vertices, BOX.faces, Material("linear"), **kwargs)
     solver = _solver(b)
     try:
-        found = {f: p for f, p in present(kernel_source(solver.kernel)).items() if p}
+        found = {f: p for f, p in present(substep_source(solver)).items() if p}
     finally:
         solver.close()
     assert set(found) == {feature}, f"{feature} scene: feature code found {found}"
