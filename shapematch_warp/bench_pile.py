@@ -7,8 +7,10 @@ for ``settle`` frames, a few frames are timed. Reported per size: the cost
 per object-step [µs] (wall time per substep / objects), its ratio to the
 smallest size (the goal: within 2x from 100 to 10 000, i.e. the cost grows
 with the touching pairs, not with their square), and the share of the
-substep spent in object-object contact (broad phase, both narrow-phase
-passes, applying). Machines here are noisy: compare within one run.
+substep spent in object-object contact (broad phase, the narrow-phase
+passes, applying). ``--iterations 1,2`` also times each size at each count
+of projections per substep (``[collisions] iterations``), in the same
+process. Machines here are noisy: compare within one run.
 """
 
 from __future__ import annotations
@@ -26,8 +28,11 @@ from .meshes import make_primitive
 from .solver import Solver
 
 
-def build_pile(count: int, device=None, seed: int = 0):
-    """``count`` objects above an open box of static colliders, colliding with each other."""
+def build_pile(count: int, device=None, seed: int = 0, iterations: int = 2):
+    """``count`` objects above an open box of static colliders, colliding with each other.
+
+    ``iterations``: projections per substep (``Collisions.iterations``).
+    """
     shapes = [
         make_primitive("icosphere", subdivisions=1, radius=0.2),
         make_primitive("box", extents=[0.3, 0.3, 0.3], subdivisions=2),
@@ -37,7 +42,7 @@ def build_pile(count: int, device=None, seed: int = 0):
     half = 0.55 * side / 2 + 0.3
     b = ModelBuilder()
     b.set_ground(0.0, 0.2, 0.6)
-    b.set_collisions(thickness=0.01, restitution=0.2, friction=0.5, resolution=24)
+    b.set_collisions(thickness=0.01, restitution=0.2, friction=0.5, resolution=24, iterations=iterations)
     for cx, cy, ex, ey in [
         (half, 0, 0.1, half),
         (-half, 0, 0.1, half),
@@ -56,9 +61,9 @@ def build_pile(count: int, device=None, seed: int = 0):
     return b.finalize(device=device)
 
 
-def measure(count: int, substeps: int, settle: int, frames: int) -> dict:
+def measure(count: int, substeps: int, settle: int, frames: int, iterations: int = 2) -> dict:
     """Settles a pile of ``count`` objects, then times ``frames`` frames."""
-    model = build_pile(count)
+    model = build_pile(count, iterations=iterations)
     solver = Solver(model, 1.0 / (60 * substeps))
     state = model.state()
     for _ in range(settle):
@@ -72,6 +77,7 @@ def measure(count: int, substeps: int, settle: int, frames: int) -> dict:
     steps = frames * substeps
     return {
         "objects": count,
+        "iterations": iterations,
         "vertices": model.vertex_count,
         "us_per_object_step": 1e6 * wall / steps / count,
         "vertex_steps_per_s": model.vertex_count * steps / wall,
@@ -86,17 +92,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--substeps", type=int, default=8)
     p.add_argument("--settle", type=int, default=30, help="frames before timing (the pile forms)")
     p.add_argument("--frames", type=int, default=5, help="frames timed")
+    p.add_argument("--iterations", default="2", help="projections per substep, comma separated")
     args = p.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
-    rows = [measure(int(n), args.substeps, args.settle, args.frames) for n in args.sizes.split(",")]
-    base = rows[0]["us_per_object_step"]
-    header = "| objects | vertices | cost per object-step [µs] | vs smallest | M vertex-steps/s |"
-    print(header + " share in contacts |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    counts = [int(n) for n in args.iterations.split(",")]
+    rows = [
+        measure(int(n), args.substeps, args.settle, args.frames, k)
+        for n in args.sizes.split(",")
+        for k in counts
+    ]
+    # Ratios against the smallest size at the same iterations, and against the
+    # first iteration count at the same size.
+    by_size = {(r["objects"], r["iterations"]): r["us_per_object_step"] for r in rows}
+    smallest = rows[0]["objects"]
+    header = "| objects | iterations | vertices | cost per object-step [µs] | vs smallest |"
+    print(header + f" vs {counts[0]} iterations | M vertex-steps/s | share in contacts |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
+        cost = r["us_per_object_step"]
         print(
-            f"| {r['objects']} | {r['vertices']} | {r['us_per_object_step']:.2f} | "
-            f"{r['us_per_object_step'] / base:.2f} | {r['vertex_steps_per_s'] / 1e6:.1f} "
+            f"| {r['objects']} | {r['iterations']} | {r['vertices']} | {cost:.2f} | "
+            f"{cost / by_size[(smallest, r['iterations'])]:.2f} | "
+            f"{cost / by_size[(r['objects'], counts[0])]:.2f} | {r['vertex_steps_per_s'] / 1e6:.1f} "
             f"| {r['contact_share']:.0%} |"
         )
     return 0

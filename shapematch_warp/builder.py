@@ -20,6 +20,8 @@ from .kernels.types import MODEL_NAMES, MODEL_QUADRATIC, types_for
 from .model import Collider, Collisions, Ground, Model
 
 PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
+# Most signed distance grid nodes along a rest mesh's longest axis (Collisions.resolution).
+MAX_SDF_RESOLUTION = 256
 # Most projections per collision substep (Collisions.iterations): each costs
 # about one more substep without contacts and one more narrow phase.
 MAX_CONTACT_PROJECTIONS = 16
@@ -486,8 +488,10 @@ class ModelBuilder:
             raise ValueError(f"collision restitution must be in [0, 1], got {restitution}")
         if not (math.isfinite(friction) and friction >= 0.0):
             raise ValueError(f"collision friction must be finite and >= 0, got {friction}")
-        if int(resolution) != resolution or not (4 <= resolution <= 256):
-            raise ValueError(f"collision resolution must be an integer in [4, 256], got {resolution}")
+        if int(resolution) != resolution or not (4 <= resolution <= MAX_SDF_RESOLUTION):
+            raise ValueError(
+                f"collision resolution must be an integer in [4, {MAX_SDF_RESOLUTION}], got {resolution}"
+            )
         if int(iterations) != iterations or not (1 <= iterations <= MAX_CONTACT_PROJECTIONS):
             raise ValueError(
                 f"collision iterations must be an integer in [1, {MAX_CONTACT_PROJECTIONS}], got {iterations}"

@@ -73,7 +73,15 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from .builder import PRECISIONS, Clusters, Material, ModelBuilder, Plasticity
+from .builder import (
+    MAX_CONTACT_PROJECTIONS,
+    MAX_SDF_RESOLUTION,
+    PRECISIONS,
+    Clusters,
+    Material,
+    ModelBuilder,
+    Plasticity,
+)
 from .errors import SceneError
 from .kernels.polar import POLAR_METHODS
 from .kernels.types import MODEL_NAMES
@@ -498,12 +506,14 @@ class _Table:
     def number(self, k: str, default: Any = _MISSING, **bounds) -> float:
         return self.r.number(self.key(k), self.raw(k, default), **bounds)
 
-    def integer(self, k: str, default: Any = _MISSING, ge: int | None = None) -> int:
+    def integer(self, k: str, default: Any = _MISSING, ge: int | None = None, le: int | None = None) -> int:
         v = self.raw(k, default)
         if not _is_int(v):
             self.fail(k, f"must be an integer, {_got(v)}")
         if ge is not None and v < ge:
             self.fail(k, f"must be >= {ge}, got {v}")
+        if le is not None and v > le:
+            self.fail(k, f"must be <= {le}, got {v}")
         return int(v)
 
     def string(self, k: str, default: Any = _MISSING, choices: Iterable[str] | None = None) -> str:
@@ -612,8 +622,8 @@ class _Reader:
             thickness=t.number("thickness", d.thickness, ge=0.0, unit="m"),
             restitution=t.number("restitution", d.restitution, ge=0.0, le=1.0),
             friction=t.number("friction", d.friction, ge=0.0),
-            resolution=t.integer("resolution", d.resolution, ge=4),
-            iterations=t.integer("iterations", d.iterations, ge=1),
+            resolution=t.integer("resolution", d.resolution, ge=4, le=MAX_SDF_RESOLUTION),
+            iterations=t.integer("iterations", d.iterations, ge=1, le=MAX_CONTACT_PROJECTIONS),
         )
 
     def colliders(self, entries: Any) -> list[ColliderSpec]:

@@ -62,6 +62,13 @@ def test_full_scene_parses_every_key():
         friction = 1.5
         half_size = 7
 
+        [collisions]
+        thickness = 0.02
+        restitution = 0.1
+        friction = 0.9
+        resolution = 20
+        iterations = 3
+
         [[objects]]
         name = "ball"
         mesh = { primitive = "icosphere", subdivisions = 1, radius = 0.25 }
@@ -83,6 +90,9 @@ def test_full_scene_parses_every_key():
     assert (s.precision, s.polar, s.polar_iterations) == ("float64", "iterative", 2)
     assert scene.ground == GroundSettings(height=-0.5, restitution=0.0, friction=1.5, half_size=7.0)
     assert scene.ground_half_size() == 7.0
+    c = scene.collisions
+    assert (c.thickness, c.restitution, c.friction, c.resolution, c.iterations) == (0.02, 0.1, 0.9, 20, 3)
+    assert scene.build(device="cpu").collisions == c
     (obj,) = scene.objects
     assert obj.name == "ball" and obj.mesh.n_vertices == 42
     assert obj.position == (1.0, 2.0, 3.0) and obj.scale == (1.0, 2.0, 3.0)
@@ -505,6 +515,32 @@ BAD = [
     ),
     ("plasticity-negative", BOX + "plasticity = { creep = -1 }\n", "objects[0].plasticity.creep", "got -1"),
     ("plasticity-nan", BOX + "plasticity = { max = nan }\n", "objects[0].plasticity.max", "nan"),
+    (
+        "collisions-key",
+        "[collisions]\niteration = 2\n" + BOX,
+        "collisions.iteration",
+        "did you mean 'iterations'",
+    ),
+    (
+        "collisions-iterations-0",
+        "[collisions]\niterations = 0\n" + BOX,
+        "collisions.iterations",
+        ">= 1, got 0",
+    ),
+    ("collisions-iterations-big", "[collisions]\niterations = 17\n" + BOX, "collisions.iterations", "<= 16"),
+    (
+        "collisions-iterations-float",
+        "[collisions]\niterations = 1.5\n" + BOX,
+        "collisions.iterations",
+        "integer",
+    ),
+    (
+        "collisions-resolution-big",
+        "[collisions]\nresolution = 300\n" + BOX,
+        "collisions.resolution",
+        "<= 256",
+    ),
+    ("collisions-thickness", "[collisions]\nthickness = -0.1\n" + BOX, "collisions.thickness", "got -0.1"),
 ]
 
 
