@@ -1,7 +1,9 @@
 """Object-object contact: a broad phase over object bounds, a narrow phase in rest frames.
 
-After the substep kernel has moved every vertex (and written each object's
-bounds and frame, see ``StepFeatures.collisions``):
+After each projection of a collision substep (``kernels/project.py``: the
+shape-matching kernel has moved every vertex and written each object's
+bounds and frame, see ``StepFeatures.collisions``, and the velocity kernel
+has set v to the substep's motion so far):
 
 1. a ``wp.Bvh`` over the objects' bounds, refitted once per substep, finds
    the objects whose bounds overlap (cost grows with the touching pairs, not
@@ -19,7 +21,7 @@ bounds and frame, see ``StepFeatures.collisions``):
    along the pair normal (B's normal blended with A's own, see
    :func:`collide_kernel`; position form,
    with sticking friction on the substep's relative tangential displacement,
-   no velocity from the push), the two objects' approach is stopped between
+   no velocity from the push here), the two objects' approach is stopped between
    the objects as rigid bodies (an impulse through the contact point), and
    the rest of the vertices' approach between the two vertices. Each pair's
    corrections go to buffers of the launching thread, so CPU shards never
@@ -28,8 +30,8 @@ bounds and frame, see ``StepFeatures.collisions``):
    applied, then the ground and static colliders again.
 
 Steps 2-3 are relaxed (Jacobi) ``solver.CONTACT_ITERATIONS`` times per
-substep, each time with the objects' velocities taken afresh, so that a
-column of objects passes its weight down within a few substeps.
+projection, each time with the objects' velocities taken afresh; the
+projections that follow carry the pushes to the whole of each object.
 
 B's shape is taken as its rest shape under its linear fit, moved by the
 nearest rest vertex's own displacement from that fit: a lookup that costs
@@ -111,8 +113,9 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       thickness by stopping the approach, with next to no push-out, and a
       bound by the push-out alone let the contact slide (the stack of 5
       boxes at 2 substeps: creep 51 mm in the third second, 30 mm with this
-      bound). The push-out writes no velocity: recovering an overlap must
-      not become a bounce;
+      bound). The push-out writes no velocity here; the substep's velocity
+      is the motion it made (``kernels/project.py``), so it counts as
+      motion like any other correction of the substep;
     - object velocity (``object_dv``, ``object_dw``): the objects as rigid
       bodies (centre-of-mass velocity V, angular velocity ω = I⁻¹ L, from
       :func:`object_motion_kernel`). Their approach at the contact point,
