@@ -168,7 +168,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         grid_offset: wp.array(dtype=wp.int32),
         grid_distance: wp.array(dtype=wp.float32),
         grid_nearest: wp.array(dtype=wp.int32),
-        object_mass: wp.array(dtype=st.scalar),
+        object_inv_mass: wp.array(dtype=scalar),
         vertex_mass: wp.array(dtype=st.scalar),
         vertex_pinned: wp.array(dtype=wp.uint8),
         vertex_rest: wp.array(dtype=st.vec3),
@@ -344,8 +344,8 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                         # normal one stops the approach, the tangential one
                                         # (Coulomb, at most friction x the normal one) the
                                         # sliding of the rigid motions.
-                                        wa = scalar(1.0) / scalar(object_mass[a])
-                                        wb = scalar(1.0) / scalar(object_mass[b])
+                                        wa = object_inv_mass[a]
+                                        wb = object_inv_mass[b]
                                         Ia = object_inertia_inv[a]
                                         Ib = object_inertia_inv[b]
                                         lam = dVn / inverse_mass_along(wa, wb, Ia, Ib, ra, rb, n)
@@ -471,7 +471,8 @@ def object_motion_kernel(storage, compute, shards: int):
     Writes the centre-of-mass velocity, the angular velocity ω = I⁻¹ L and
     the centre of mass (of the positions as they are now; local to the
     object's origin for float32 storage); with ``full``, first I⁻¹ (about the
-    centre of mass; the relaxation's later passes reuse it).
+    centre of mass; the relaxation's later passes reuse it), zero for an
+    anchored object (``object_inv_mass`` 0: it has pinned vertices).
 
     Only objects with pairs this substep (``object_count``) are visited.
     """
@@ -486,6 +487,7 @@ def object_motion_kernel(storage, compute, shards: int):
     def object_motion(
         object_vertex_start: wp.array(dtype=wp.int32),
         vertex_mass: wp.array(dtype=st.scalar),
+        object_inv_mass: wp.array(dtype=scalar),
         object_offset: int,
         object_count: wp.array2d(dtype=scalar),
         full: int,
@@ -531,6 +533,9 @@ def object_motion_kernel(storage, compute, shards: int):
             inertia = wp.trace(S) * eye - S
             inertia += (scalar(1.0e-6) * wp.trace(inertia)) * eye
             Iinv = wp.inverse(inertia)
+            if object_inv_mass[o] == scalar(0.0):
+                # Anchored (pinned): the rigid-body impulses neither move nor turn it.
+                Iinv = mat33(scalar(0.0))
         velocity[o] = V
         omega[o] = Iinv * L
         com[o] = c

@@ -106,10 +106,13 @@ def predict_kernel(storage, compute, pins: bool, ground: bool, colliders: bool):
                 x[i] = st.vec3(xi)
                 xi = vec3(x[i])
             x_old[i] = st.vec3(xi)
-            vi = keep * vec3(v[i]) + hg
             if wp.static(pins):
                 if vertex_pinned[i] != wp.uint8(0):
-                    vi = vec3(scalar(0.0))
+                    # Kinematic: stays, at rest, whatever the colliders.
+                    v[i] = st.vec3(st.scalar(0.0))
+                    v_extra[i] = vec3(scalar(0.0))
+                    continue
+            vi = keep * vec3(v[i]) + hg
             xn = xi + h * vi
             if wp.static(ground or colliders):
                 xn, vi = static_response(
@@ -124,11 +127,12 @@ def predict_kernel(storage, compute, pins: bool, ground: bool, colliders: bool):
 
 
 @functools.cache
-def velocity_kernel(storage, compute, ground: bool, colliders: bool):
+def velocity_kernel(storage, compute, pins: bool, ground: bool, colliders: bool):
     """Returns the kernel setting v = (x - x_old) / h + v_extra; launch with dim = objects of a shard.
 
     With ``ground`` or ``colliders`` it then applies them to (x, v), without
-    bounce (the projections must not end inside them).
+    bounce (the projections must not end inside them); not to pinned
+    vertices (``pins``), which stay where they are.
     """
     st = types_for(storage)
     local = storage == wp.float32  # positions relative to each object's origin (State.origin)
@@ -142,6 +146,7 @@ def velocity_kernel(storage, compute, ground: bool, colliders: bool):
     def velocity_from_motion(
         # Model:
         object_vertex_start: wp.array(dtype=wp.int32),
+        vertex_pinned: wp.array(dtype=wp.uint8),
         ground_height: scalar,
         ground_restitution: scalar,
         ground_friction: scalar,
@@ -167,13 +172,17 @@ def velocity_kernel(storage, compute, ground: bool, colliders: bool):
         for i in range(start, end):
             xi = vec3(x[i])
             vi = (xi - vec3(x_old[i])) * inv_h + v_extra[i]
+            touch = True
+            if wp.static(pins):
+                touch = vertex_pinned[i] == wp.uint8(0)
             if wp.static(ground or colliders):
-                xn, vn = static_response(
-                    xi, vi, org, ground_height, ground_restitution, ground_friction, static_colliders,
-                    scalar(NO_BOUNCE), h,
-                )  # fmt: skip
-                store(x, i, xn, org, ground_height)
-                vi = vn
+                if touch:
+                    xn, vn = static_response(
+                        xi, vi, org, ground_height, ground_restitution, ground_friction, static_colliders,
+                        scalar(NO_BOUNCE), h,
+                    )  # fmt: skip
+                    store(x, i, xn, org, ground_height)
+                    vi = vn
             v[i] = st.vec3(vi)
 
     return velocity_from_motion

@@ -240,14 +240,21 @@ class Solver:
             self._object_com = wp.zeros(m.object_count, dtype=ct.vec3)
             self._object_inertia_inv = wp.zeros(m.object_count, dtype=ct.mat33)
             self._object_dw = wp.zeros((k, m.object_count), dtype=ct.vec3)
+            # The objects' inverse masses for the rigid-body contact impulses: an
+            # object with pinned vertices is anchored (0), its pins hold it.
+            pinned = np.zeros(m.object_count, dtype=bool)
+            if m.has_pins:
+                pinned = np.add.reduceat(m.vertex_pinned.numpy().astype(np.int64), starts[:-1]) > 0
+            mass = m.object_mass.numpy().astype(np.float64)
+            self._object_inv_mass = wp.array(np.where(pinned, 0.0, 1.0 / mass), dtype=self._compute)
             self._x_old = wp.zeros(m.vertex_count, dtype=st.vec3)
             self._v_extra = wp.zeros(m.vertex_count, dtype=ct.vec3)
             self._projection_keep = wp.zeros(m.object_count, dtype=m.scalar)
             self._contacts = m.collisions
         ground, colliders = m.ground is not None, len(m.collider_specs) > 0
         self._predict = predict_kernel(m.scalar, self._compute, m.has_pins, ground, colliders)
-        self._velocity = velocity_kernel(m.scalar, self._compute, ground, colliders)
-        self._final_velocity = velocity_kernel(m.scalar, self._compute, False, False)
+        self._velocity = velocity_kernel(m.scalar, self._compute, m.has_pins, ground, colliders)
+        self._final_velocity = velocity_kernel(m.scalar, self._compute, False, False, False)
         self._motion = object_motion_kernel(m.scalar, self._compute, len(self.shards))
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
         self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
@@ -320,7 +327,7 @@ class Solver:
             ]  # fmt: skip
             out["predict"].append(launch(self._predict, count, inputs))
             inputs = [
-                m.object_vertex_start, gh, ge, gf, m.colliders, first, s(self.dt),
+                m.object_vertex_start, m.vertex_pinned, gh, ge, gf, m.colliders, first, s(self.dt),
                 state.x, state.v, state.origin, self._x_old, self._v_extra,
             ]  # fmt: skip
             out["velocity"].append(launch(self._velocity, count, inputs))
@@ -335,7 +342,7 @@ class Solver:
                     bounce = int(it == 1 and projection == 0)
                     inputs = [
                         m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
-                        m.grid_offset, m.grid_distance, m.grid_nearest, m.object_mass, m.vertex_mass,
+                        m.grid_offset, m.grid_distance, m.grid_nearest, self._object_inv_mass, m.vertex_mass,
                         m.vertex_pinned, m.vertex_rest,
                         s(c.thickness), s(c.restitution), s(c.friction),
                         first, s(self.dt), s(self.bounce_speed), bounce, self._bvh.id,
@@ -350,7 +357,8 @@ class Solver:
                     # The objects' motions afresh each iteration (the last one's exchange moved
                     # them); their inertia once per projection.
                     per_object = [
-                        m.object_vertex_start, m.vertex_mass, first, self._object_n, int(it == 1),
+                        m.object_vertex_start, m.vertex_mass, self._object_inv_mass, first, self._object_n,
+                        int(it == 1),
                         state.x, state.v,
                         self._object_velocity, self._object_omega, self._object_com, self._object_inertia_inv,
                     ]  # fmt: skip

@@ -183,6 +183,39 @@ def test_pile_of_spheres_comes_to_rest(substeps):
     assert np.abs(v).max() < 0.05, np.abs(v).max()
 
 
+def test_pinned_object_holds_what_rests_on_it():
+    # A slab with every vertex pinned is anchored: the contacts' rigid-body
+    # impulses must not move it (they did: treated as a free body of its mass,
+    # a pinned slab under a resting box sank at 67 mm/s at 2 substeps, the box
+    # with it), and a box resting on it tilted by 20 degrees with friction 0.8
+    # (> tan 20 degrees) stays put.
+    slab = make_primitive("box", extents=[2.0, 2.0, 0.2], subdivisions=20)
+    box = make_primitive("box", extents=[0.3, 0.3, 0.3], subdivisions=2)
+    b = ModelBuilder()
+    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.8)
+    tilt = np.radians(20.0)
+    q = (np.sin(tilt / 2), 0.0, 0.0, np.cos(tilt / 2))
+    b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=3e4), rotation=q,
+                 pinned=np.arange(len(slab.vertices)))  # fmt: skip
+    normal = np.array([0.0, -np.sin(tilt), np.cos(tilt)])
+    b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=3.0),
+                 position=tuple(normal * (0.1 + 0.15 + 0.012)), rotation=q)  # fmt: skip
+    model = b.finalize("cpu")
+    slab_x, box_x = _slices(model)
+    state = model.state()
+    x0 = state.positions()
+    solver = Solver(model, 1.0 / 120)
+    solver.advance(state, 120)  # 1 s to settle
+    x1 = state.positions()
+    solver.advance(state, 120)  # 1 s more
+    x2 = state.positions()
+    assert np.array_equal(x2[slab_x], x0[slab_x])
+    # Resting on the slab, not through it, and not sliding (measured: 0.2 mm in the second second).
+    height = (x2[box_x].mean(0) - x0[slab_x].mean(0)) @ normal
+    assert 0.23 < height < 0.27, height
+    assert np.abs(x2[box_x] - x1[box_x]).max() < 1e-3, np.abs(x2[box_x] - x1[box_x]).max()
+
+
 @pytest.mark.parametrize("precision", ["float32", "float64"])
 def test_object_motion_matches_numpy(precision):
     # The rigid motion the object-level contact response works with: centre of
@@ -211,12 +244,17 @@ def test_object_motion_matches_numpy(precision):
     out = [wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d),
            wp.zeros(1, dtype=wp.mat33d)]  # fmt: skip
     count = wp.ones((1, 1), dtype=wp.float64)
-    wp.launch(
-        kernel,
-        dim=1,
-        inputs=[model.object_vertex_start, model.vertex_mass, 0, count, 1, state.x, state.v, *out],
-    )
-    got_v, got_w, got_c, got_iinv = (a.numpy()[0] for a in out)
+
+    def launch(inv_mass):
+        w = wp.array([inv_mass], dtype=wp.float64)
+        inputs = [model.object_vertex_start, model.vertex_mass, w, 0, count, 1, state.x, state.v, *out]
+        wp.launch(kernel, dim=1, inputs=inputs)
+        return (a.numpy()[0] for a in out)
+
+    # An anchored object (pinned vertices: inverse mass 0) neither moves nor turns under the impulses.
+    _v, got_w, _c, got_iinv = launch(0.0)
+    assert not np.any(got_iinv) and not np.any(got_w)
+    got_v, got_w, got_c, got_iinv = launch(1.0 / m.sum())
     com = got_c + (state.origin.numpy()[0] if precision == "float32" else 0.0)
     # The kernel regularises I by 1e-6 of its trace: ω is the rigid one to 1e-5.
     reg = inertia + 1e-6 * np.trace(inertia) * np.eye(3)

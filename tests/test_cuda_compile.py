@@ -52,7 +52,7 @@ def _compile_chunk(jobs) -> list[str]:
         elif kind == "predict":
             kernel = predict_kernel(scalar, wp.float64, bool(index), bool(index), bool(index))
         elif kind == "velocity":
-            kernel = velocity_kernel(scalar, wp.float64, bool(index), bool(index))
+            kernel = velocity_kernel(scalar, wp.float64, bool(index), bool(index), bool(index))
         elif kind == "projection":
             # A collision substep's projection: every feature but the ground and colliders, no rebase.
             features = dataclasses.replace(variants[-1], ground=False, colliders=False, rebase=False)
