@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from .contact import collider_struct, static_response_func
+from .contact import NO_BOUNCE, collider_struct, static_response_func
 from .polar import polar_rotation_func
 from .types import MODEL_LINEAR, MODEL_QUADRATIC, MODEL_RIGID, types_for
 from .volume import nearest_volume_preserving_func
@@ -76,11 +76,13 @@ class StepFeatures:
             substep, a steady push that nothing pulls back.
         diagnostics: write per-group centroid, A_pq, rotation, goal map and
             per-vertex goals (for tests and tools; off in production).
-        rebase: with float32 storage, move an object's origin when its first
-            vertex is far from it (see REBASE_DISTANCE). Off for the
-            projections of a collision substep (``kernels/project.py``), which
-            moves the origins in its prediction instead, so that the
-            substep-start positions stay in the frame of the current ones.
+        project: the kernel is a projection of a collision substep
+            (``kernels/project.py``): with ``predicting``, each object's vertices
+            are first predicted (x_old = x, v = keep v + h g, x += h v, the
+            ground and colliders with their bounce, what of v the motion does
+            not explain kept in v_extra; the origin moves here, once per
+            substep); then x += alpha (g(x) - x), v = (x - x_old)/h +
+            v_extra, the ground and colliders without bounce.
     """
 
     linear: bool = True
@@ -95,7 +97,7 @@ class StepFeatures:
     plasticity: bool = False
     accumulate64: bool = True
     diagnostics: bool = False
-    rebase: bool = True
+    project: bool = False
 
 
 @functools.cache
@@ -364,6 +366,8 @@ def step_kernel(scalar, features: StepFeatures):
         org: vec3,
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
+        x_old: wp.array(dtype=st.vec3),
+        v_extra: wp.array(dtype=vec3),
         diag_goal: wp.array(dtype=st.vec3),
     ):
         # Moves vertex i towards its goal x[i] + d (org: the object's origin).
@@ -374,12 +378,23 @@ def step_kernel(scalar, features: StepFeatures):
             if vertex_pinned[i] != wp.uint8(0):
                 v[i] = st.vec3(storage(0.0))
                 return xi
-        vi = keep * vec3(v[i]) + ah * d + hg
-        xn = xi + h * vi
-        if wp.static(f.ground or f.colliders):
-            xn, vi = static_response(
-                xn, vi, org, ground_height, ground_restitution, ground_friction, colliders, bounce_speed, h
-            )
+        if wp.static(f.project):
+            # A projection: x += alpha (g - x); the velocity is the substep's motion.
+            xn = xi + h * (ah * d)
+            vi = (xn - vec3(x_old[i])) / h + v_extra[i]
+            if wp.static(f.ground or f.colliders):
+                xn, vi = static_response(
+                    xn, vi, org, ground_height, ground_restitution, ground_friction, colliders,
+                    scalar(NO_BOUNCE), h,
+                )  # fmt: skip
+        else:
+            vi = keep * vec3(v[i]) + ah * d + hg
+            xn = xi + h * vi
+            if wp.static(f.ground or f.colliders):
+                xn, vi = static_response(
+                    xn, vi, org, ground_height, ground_restitution, ground_friction, colliders,
+                    bounce_speed, h,
+                )  # fmt: skip
         store(x, i, xn, org, ground_height)
         v[i] = st.vec3(vi)
         return xn
@@ -415,6 +430,8 @@ def step_kernel(scalar, features: StepFeatures):
         object_alpha: wp.array(dtype=st.scalar),
         object_keep: wp.array(dtype=st.scalar),
         bounce_speed: scalar,
+        plastic_h: scalar,
+        predicting: int,
         # State in/out:
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
@@ -423,6 +440,9 @@ def step_kernel(scalar, features: StepFeatures):
         origin: wp.array(dtype=wp.vec3d),
         # Scratch:
         vertex_goal_sum: wp.array(dtype=vec3),
+        # A collision substep's (``project``): the positions at its start, the velocity not from motion:
+        x_old: wp.array(dtype=st.vec3),
+        v_extra: wp.array(dtype=vec3),
         # Out, for the contact stage (collisions only):
         object_lower: wp.array(dtype=wp.vec3f),
         object_upper: wp.array(dtype=wp.vec3f),
@@ -455,6 +475,40 @@ def step_kernel(scalar, features: StepFeatures):
         org = vec3(scalar(0.0))
         if wp.static(local):
             org = vec3(origin[o])
+
+        if wp.static(f.project):
+            if predicting != 0:
+                # The prediction of a collision substep (see StepFeatures.project).
+                moved = vec3(scalar(0.0))
+                if wp.static(local):
+                    lead = vec3(x[start])
+                    size = scalar(1.0) / scalar(group_quad_inv_size[g0])
+                    if wp.length(lead) > scalar(REBASE_DISTANCE) * size:
+                        moved = lead
+                        origin[o] = origin[o] + wp.vec3d(moved)
+                        org = vec3(origin[o])
+                for i in range(start, end):
+                    xi = vec3(x[i]) - moved
+                    if wp.static(local):
+                        # Stored, so that x - x_old is exact for a vertex that does not move.
+                        x[i] = st.vec3(xi)
+                        xi = vec3(x[i])
+                    x_old[i] = st.vec3(xi)
+                    if wp.static(f.pins):
+                        if vertex_pinned[i] != wp.uint8(0):
+                            v[i] = st.vec3(storage(0.0))
+                            v_extra[i] = vec3(scalar(0.0))
+                            continue
+                    vi = keep * vec3(v[i]) + hg
+                    xn = xi + h * vi
+                    if wp.static(f.ground or f.colliders):
+                        xn, vi = static_response(
+                            xn, vi, org, ground_height, ground_restitution, ground_friction, colliders,
+                            bounce_speed, h,
+                        )  # fmt: skip
+                    store(x, i, xn, org, ground_height)
+                    v_extra[i] = vi - (vec3(x[i]) - xi) / h
+                    v[i] = st.vec3(vi)
 
         # Bounds and centroid of the updated positions (relative to the first
         # vertex), and the linear goal map (a rotation for clustered objects),
@@ -502,7 +556,7 @@ def step_kernel(scalar, features: StepFeatures):
                     apq_x,
                 )
             shift, t0, R, TL, TS, TX = match_group(
-                g, model, is_quad, beta, h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
+                g, model, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
                 group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_rotation,
                 group_plastic, diag_apq, diag_rotation, diag_transform,
             )  # fmt: skip
@@ -520,7 +574,7 @@ def step_kernel(scalar, features: StepFeatures):
                 d = (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
                 xn = integrate(
                     i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                    ground_friction, bounce_speed, colliders, org, x, v, diag_goal,
+                    ground_friction, bounce_speed, colliders, org, x, v, x_old, v_extra, diag_goal,
                 )  # fmt: skip
                 if wp.static(f.collisions):
                     new_m += scalar(vertex_mass[i])
@@ -565,8 +619,8 @@ def step_kernel(scalar, features: StepFeatures):
                             apq_x,
                         )
                     shift, t0, R, TL, TS, TX = match_group(
-                        g, model, is_quad, beta, h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
-                        group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean,
+                        g, model, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq,
+                        apq_x, Sp, group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean,
                         group_rotation, group_plastic, diag_apq, diag_rotation, diag_transform,
                     )  # fmt: skip
                     if g == g0:
@@ -589,7 +643,7 @@ def step_kernel(scalar, features: StepFeatures):
                     vertex_goal_sum[i] = vec3(scalar(0.0))
                     xn = integrate(
                         i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                        ground_friction, bounce_speed, colliders, org, x, v, diag_goal,
+                        ground_friction, bounce_speed, colliders, org, x, v, x_old, v_extra, diag_goal,
                     )  # fmt: skip
                     if wp.static(f.collisions):
                         new_m += scalar(vertex_mass[i])
@@ -597,7 +651,7 @@ def step_kernel(scalar, features: StepFeatures):
                         lo = wp.min(lo, xn)
                         hi = wp.max(hi, xn)
         shift = vec3(scalar(0.0))
-        if wp.static(local and f.rebase):
+        if wp.static(local and not f.project):
             # Keep the origin near the object: move it to the first vertex
             # once that is more than REBASE_DISTANCE radii away.
             first = vec3(x[start])

@@ -26,8 +26,9 @@ import numpy as np
 import warp as wp
 
 from .kernels.collide import apply_kernel, collide_kernel, object_motion_kernel
+from .kernels.contact import NO_BOUNCE
 from .kernels.polar import POLAR_METHODS
-from .kernels.project import NO_BOUNCE, predict_kernel, velocity_kernel
+from .kernels.project import velocity_kernel
 from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
 from .kernels.types import types_for
 from .model import Model, State
@@ -142,17 +143,10 @@ class Solver:
         )
         self._compute = compute_scalar(scalar, self.features)
         # A collision substep predicts, then projects (kernels/project.py): its
-        # shape-matching kernel is a projection without ground or colliders
-        # (the prediction and velocity kernels apply them), and the origins
-        # move in the prediction only.
+        # shape-matching kernel is the projection variant.
         projecting = model.collisions is not None
         self.iterations = model.collisions.iterations if projecting else 1
-        self.kernel = step_kernel(
-            scalar,
-            dataclasses.replace(self.features, ground=False, colliders=False, rebase=False)
-            if projecting
-            else self.features,
-        )
+        self.kernel = step_kernel(scalar, dataclasses.replace(self.features, project=projecting))
 
         # Material parameters at this step length: physical k and c become
         # the per-step alpha and velocity factor.
@@ -211,6 +205,8 @@ class Solver:
         with wp.ScopedDevice(self.device):
             if m.collisions is None:
                 self._contacts = None
+                self._x_old = wp.zeros(1, dtype=st.vec3)
+                self._v_extra = wp.zeros(1, dtype=ct.vec3)
                 self._frame_out = [
                     wp.zeros(1, dtype=wp.vec3f), wp.zeros(1, dtype=wp.vec3f),
                     wp.zeros(1, dtype=st.vec3), wp.zeros(1, dtype=st.mat33),
@@ -249,12 +245,9 @@ class Solver:
             self._object_inv_mass = wp.array(np.where(pinned, 0.0, 1.0 / mass), dtype=self._compute)
             self._x_old = wp.zeros(m.vertex_count, dtype=st.vec3)
             self._v_extra = wp.zeros(m.vertex_count, dtype=ct.vec3)
-            self._projection_keep = wp.zeros(m.object_count, dtype=m.scalar)
             self._contacts = m.collisions
         ground, colliders = m.ground is not None, len(m.collider_specs) > 0
-        self._predict = predict_kernel(m.scalar, self._compute, m.has_pins, ground, colliders)
-        self._velocity = velocity_kernel(m.scalar, self._compute, m.has_pins, ground, colliders)
-        self._final_velocity = velocity_kernel(m.scalar, self._compute, False, False, False)
+        self._final_velocity = velocity_kernel(m.scalar, self._compute, len(self.shards))
         self._motion = object_motion_kernel(m.scalar, self._compute, len(self.shards))
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
         self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
@@ -265,72 +258,67 @@ class Solver:
         """Every kernel a substep launches (the step kernel first)."""
         if self._contacts is None:
             return [self.kernel]
-        return [
-            self.kernel, self._predict, self._velocity, self._final_velocity, self._count, self._collide,
-            self._apply, self._motion,
-        ]  # fmt: skip
+        return [self.kernel, self._final_velocity, self._count, self._collide, self._apply, self._motion]
 
     def _shard_launches(self, state: State) -> list:
-        """Recorded launches of every shard, bound to ``state``'s arrays (cached)."""
+        """Recorded step launches of every shard, bound to ``state``'s arrays (cached).
+
+        For a collision substep, the first projection's (with the prediction);
+        the other stages are in ``self._launches[key][2]`` (:meth:`_contact_launches`).
+        """
         key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
         launches = self._launches.get(key)
         if launches is None:
-            m, d, s = self.model, self.diagnostics, self._compute
             projecting = self._contacts is not None
-            # A collision substep's projections: no gravity, no damping, and h / iterations
-            # (positions move by alpha_k (g - x) whatever h; the plastic flow adds up to h).
-            gravity = (0.0, 0.0, 0.0) if projecting else m.gravity
-            keep = self._projection_keep if projecting else self.object_keep
-            h = self.dt / self.iterations
-            launches = []
-            for first, count in self.shards:
-                inputs = [
-                    m.object_vertex_start, m.object_group_start, m.object_model, m.object_beta,
-                    m.object_plastic, m.group_member_start, m.group_members, m.group_rest_center,
-                    m.group_aqq_inv, m.group_aqq_inv_sqrt, m.group_aqq_inv_quad, m.group_quad_inv_size,
-                    m.group_quad_mean,
-                    m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count,
-                    types_for(s).vec3(*gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
-                    m.colliders,
-                    first, s(h), self.object_alpha, keep, s(self.bounce_speed),
-                    state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
-                    self.vertex_goal_sum, *self._frame_out,
-                    d.centroid, d.apq, d.rotation, d.transform, d.goal,
-                ]  # fmt: skip
-                launches.append(
-                    wp.launch(self.kernel, dim=count, inputs=inputs, device=self.device, record_cmd=True)
-                )
+            steps = self._step_launches(state, first=1 if projecting else 0)
             contact = self._contact_launches(state) if projecting else None
             # Keep the state alive with its launches, so that its ids are not reused.
-            self._launches[key] = launches = [launches, state, contact]
+            self._launches[key] = launches = [steps, state, contact]
         return launches[0]
+
+    def _step_launches(self, state: State, first: int) -> list:
+        """Recorded step-kernel launches of every shard; ``first``: with a collision substep's prediction."""
+        m, d, s = self.model, self.diagnostics, self._compute
+        # A collision substep's plastic flow adds up to h over its projections.
+        plastic_h = self.dt / self.iterations
+        out = []
+        for start, count in self.shards:
+            inputs = [
+                m.object_vertex_start, m.object_group_start, m.object_model, m.object_beta,
+                m.object_plastic, m.group_member_start, m.group_members, m.group_rest_center,
+                m.group_aqq_inv, m.group_aqq_inv_sqrt, m.group_aqq_inv_quad, m.group_quad_inv_size,
+                m.group_quad_mean,
+                m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count,
+                types_for(s).vec3(*m.gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
+                m.colliders,
+                start, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed), s(plastic_h),
+                first,
+                state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
+                self.vertex_goal_sum, self._x_old, self._v_extra, *self._frame_out,
+                d.centroid, d.apq, d.rotation, d.transform, d.goal,
+            ]  # fmt: skip
+            out.append(self._record(self.kernel, count, inputs))
+        return out
 
     def _contact_launches(self, state: State) -> dict:
         """Recorded launches of every shard, bound to ``state``, of a collision substep's other stages.
 
-        Returns a dict: ``predict``, ``velocity`` (with the colliders), ``final``
-        (the velocity alone), each a list over the shards, and ``iterations``:
-        per projection, (count pass, [(object motions, narrow phase, apply)]
-        per relaxation iteration), each a list over the shards.
+        Returns a dict: ``project`` (the step kernel of the projections after
+        the first) and ``final`` (the velocity of the objects the contacts
+        moved), each a list over the shards, and ``iterations``: per
+        projection, (count pass, [(object motions, narrow phase, apply)] per
+        relaxation iteration), each a list over the shards.
         """
         m, s, c = self.model, self._compute, self._contacts
         lower, upper, center, frame = self._frame_out
         gh, ge, gf = (s(value) for value in self._ground)
         launch = self._record
-        out = {"predict": [], "velocity": [], "final": [], "iterations": []}
-        for first, count in self.shards:
-            inputs = [
-                m.object_vertex_start, m.object_group_start, m.group_quad_inv_size, m.vertex_pinned,
-                types_for(s).vec3(*m.gravity), gh, ge, gf, m.colliders,
-                first, s(self.dt), self.object_keep, s(self.bounce_speed),
-                state.x, state.v, state.origin, self._x_old, self._v_extra,
-            ]  # fmt: skip
-            out["predict"].append(launch(self._predict, count, inputs))
-            inputs = [
-                m.object_vertex_start, m.vertex_pinned, gh, ge, gf, m.colliders, first, s(self.dt),
-                state.x, state.v, state.origin, self._x_old, self._v_extra,
-            ]  # fmt: skip
-            out["velocity"].append(launch(self._velocity, count, inputs))
+        # Per projection: the step kernel (the prediction in the first, recorded by
+        # _shard_launches), then the contacts; last, the velocity of what they moved.
+        out = {"project": self._step_launches(state, first=0), "final": [], "iterations": []}
+        for start, count in self.shards:
+            inputs = [m.object_vertex_start, start, s(self.dt), self._object_n, state.x, state.v,
+                      self._x_old, self._v_extra]  # fmt: skip
             out["final"].append(launch(self._final_velocity, count, inputs))
         for projection in range(self.iterations):
             count_pass, relaxation = [], []
@@ -389,10 +377,8 @@ class Solver:
         go = self._go
         contacts = 0.0
         t0 = time.perf_counter()
-        run(go, stages["predict"])
-        for count_pass, relaxation in stages["iterations"]:
-            run(go, steps)
-            run(go, stages["velocity"])
+        for k, (count_pass, relaxation) in enumerate(stages["iterations"]):
+            run(go, steps if k == 0 else stages["project"])
             t1 = time.perf_counter()
             self._bvh.refit()
             self._object_n.zero_()

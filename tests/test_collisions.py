@@ -138,13 +138,13 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, jitter-free (vmax 0.024 m/s), but still settling: "
-            "it creeps 29 mm in the third second (centres up to 0.013 m/s; rolling, also with friction 2)",
+            "the pile stays apart and inside its box, but it is still settling: it creeps 27 mm in the "
+            "third second (centres up to 0.012 m/s, vmax 0.12 m/s; as much with friction 2 or 8 projections)",
         ),
         _known(
             16,
-            "the pile stays apart and inside its box, jitter-free (vmax 0.009 m/s), but still settling: "
-            "it creeps 13 mm in the third second (centres up to 0.004 m/s)",
+            "the pile stays apart and inside its box, but it is still settling: it creeps 29 mm in the "
+            "third second (centres up to 0.009 m/s, vmax 0.023 m/s)",
         ),
     ],
 )

@@ -4,7 +4,7 @@ Every kernel in both precisions, for sm_75 (Turing) and sm_90 (Hopper): the
 step kernel with no feature, each feature alone, every pair of features and
 all of them, for each polar method (all 2^8 x 3 combinations would take
 about 45 minutes here), the projection variant of a collision substep, and
-the contact, prediction, velocity and streaming kernels. The cubins go to a folder under Warp's kernel
+the contact, velocity and streaming kernels. The cubins go to a folder under Warp's kernel
 cache, so a second run only checks that they are there. The variants are
 compiled in one worker process per CPU core.
 """
@@ -17,7 +17,7 @@ from multiprocessing import get_context
 import warp as wp
 
 from shapematch_warp.kernels.collide import apply_kernel, collide_kernel, object_motion_kernel
-from shapematch_warp.kernels.project import predict_kernel, velocity_kernel
+from shapematch_warp.kernels.project import velocity_kernel
 from shapematch_warp.kernels.shape_match import (
     FEATURE_FLAGS,
     all_step_features,
@@ -49,14 +49,11 @@ def _compile_chunk(jobs) -> list[str]:
             kernel = apply_kernel(scalar, wp.float64, 2, bool(index), bool(index))
         elif kind == "motion":
             kernel = object_motion_kernel(scalar, wp.float64, 2)
-        elif kind == "predict":
-            kernel = predict_kernel(scalar, wp.float64, bool(index), bool(index), bool(index))
         elif kind == "velocity":
-            kernel = velocity_kernel(scalar, wp.float64, bool(index), bool(index), bool(index))
+            kernel = velocity_kernel(scalar, wp.float64, 2)
         elif kind == "projection":
-            # A collision substep's projection: every feature but the ground and colliders, no rebase.
-            features = dataclasses.replace(variants[-1], ground=False, colliders=False, rebase=False)
-            kernel = step_kernel(scalar, features)
+            # A collision substep's projection, with every feature.
+            kernel = step_kernel(scalar, dataclasses.replace(variants[-1], project=True))
         else:
             kernel = step_kernel(scalar, variants[index])
         paths = wp.compile_aot_module(kernel.module, arch=ARCHS, module_dir=_aot_dir())
@@ -74,9 +71,8 @@ def test_every_kernel_variant_compiles_for_cuda():
         for b in FEATURE_FLAGS:
             assert any(getattr(f, a) and getattr(f, b) for f in variants), (a, b)
     jobs = [("step", p, i) for p in PRECISIONS for i in range(len(variants))]
-    kinds = ("stream", "collide", "apply", "predict", "velocity")
-    jobs += [(kind, p, on) for kind in kinds for p in PRECISIONS for on in (0, 1)]
-    jobs += [(kind, p, 0) for kind in ("motion", "projection") for p in PRECISIONS]
+    jobs += [(kind, p, on) for kind in ("stream", "collide", "apply") for p in PRECISIONS for on in (0, 1)]
+    jobs += [(kind, p, 0) for kind in ("motion", "velocity", "projection") for p in PRECISIONS]
     workers = max(1, min(os.cpu_count() or 1, 4))
     chunks = [jobs[k::workers] for k in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
