@@ -350,6 +350,26 @@ def step_kernel(scalar, features: StepFeatures):
         return shift, t0, R, TL, TS, TX
 
     @wp.func
+    def advance(
+        xi: vec3,
+        vi: vec3,
+        h: scalar,
+        org: vec3,
+        ground_height: scalar,
+        ground_restitution: scalar,
+        ground_friction: scalar,
+        colliders: Colliders,
+        bounce_speed: scalar,
+    ):
+        # x + h v, then the ground and static colliders (with their bounce).
+        xn = xi + h * vi
+        if wp.static(f.ground or f.colliders):
+            xn, vi = static_response(
+                xn, vi, org, ground_height, ground_restitution, ground_friction, colliders, bounce_speed, h
+            )
+        return xn, vi
+
+    @wp.func
     def integrate(
         i: int,
         d: vec3,
@@ -388,13 +408,10 @@ def step_kernel(scalar, features: StepFeatures):
                     scalar(NO_BOUNCE), h,
                 )  # fmt: skip
         else:
-            vi = keep * vec3(v[i]) + ah * d + hg
-            xn = xi + h * vi
-            if wp.static(f.ground or f.colliders):
-                xn, vi = static_response(
-                    xn, vi, org, ground_height, ground_restitution, ground_friction, colliders,
-                    bounce_speed, h,
-                )  # fmt: skip
+            xn, vi = advance(
+                xi, keep * vec3(v[i]) + ah * d + hg, h, org, ground_height, ground_restitution,
+                ground_friction, colliders, bounce_speed,
+            )  # fmt: skip
         store(x, i, xn, org, ground_height)
         v[i] = st.vec3(vi)
         return xn
@@ -499,13 +516,10 @@ def step_kernel(scalar, features: StepFeatures):
                             v[i] = st.vec3(storage(0.0))
                             v_extra[i] = vec3(scalar(0.0))
                             continue
-                    vi = keep * vec3(v[i]) + hg
-                    xn = xi + h * vi
-                    if wp.static(f.ground or f.colliders):
-                        xn, vi = static_response(
-                            xn, vi, org, ground_height, ground_restitution, ground_friction, colliders,
-                            bounce_speed, h,
-                        )  # fmt: skip
+                    xn, vi = advance(
+                        xi, keep * vec3(v[i]) + hg, h, org, ground_height, ground_restitution,
+                        ground_friction, colliders, bounce_speed,
+                    )  # fmt: skip
                     store(x, i, xn, org, ground_height)
                     v_extra[i] = vi - (vec3(x[i]) - xi) / h
                     v[i] = st.vec3(vi)
