@@ -1,11 +1,11 @@
 """Object-object contact: a broad phase over object bounds, a narrow phase in rest frames.
 
 After each projection of a collision substep (``kernels/project.py``: the
-shape-matching kernel has moved every vertex and written each object's
-bounds and frame, see ``StepFeatures.collisions``, and the velocity kernel
-has set v to the substep's motion so far):
+shape-matching kernel has moved every vertex, set v to the substep's motion
+so far and written each object's bounds and frame, see
+``StepFeatures.collisions``):
 
-1. a ``wp.Bvh`` over the objects' bounds, refitted once per substep, finds
+1. a ``wp.Bvh`` over the objects' bounds, refitted once per projection, finds
    the objects whose bounds overlap (cost grows with the touching pairs, not
    with the square of the object count);
 2. :func:`object_motion_kernel` writes each object's rigid motion

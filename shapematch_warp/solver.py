@@ -8,8 +8,9 @@ at the end of :meth:`Solver.advance`: each shard's substeps are captured
 once per state as a graph (CPU graphs replay in C++; on CUDA one CUDA
 graph), so a frame costs one replay per shard, not one Python launch per
 substep. With contacts (``kernels/project.py``), the shards meet after each
-stage of a substep: prediction, then per projection the shape match, the
-velocity, the broad phase (refitted on the host) and the contact relaxation.
+stage of a substep: per projection the step kernel (the first one also
+predicting), the broad phase (refitted on the host) and the contact
+relaxation; last, the velocity of what the contacts moved.
 """
 
 from __future__ import annotations
@@ -270,14 +271,14 @@ class Solver:
         launches = self._launches.get(key)
         if launches is None:
             projecting = self._contacts is not None
-            steps = self._step_launches(state, first=1 if projecting else 0)
+            steps = self._step_launches(state, predicting=1 if projecting else 0)
             contact = self._contact_launches(state) if projecting else None
             # Keep the state alive with its launches, so that its ids are not reused.
             self._launches[key] = launches = [steps, state, contact]
         return launches[0]
 
-    def _step_launches(self, state: State, first: int) -> list:
-        """Recorded step-kernel launches of every shard; ``first``: with a collision substep's prediction."""
+    def _step_launches(self, state: State, predicting: int) -> list:
+        """Recorded step-kernel launches of every shard (``predicting``: with the collision prediction)."""
         m, d, s = self.model, self.diagnostics, self._compute
         # A collision substep's plastic flow adds up to h over its projections.
         plastic_h = self.dt / self.iterations
@@ -292,7 +293,7 @@ class Solver:
                 types_for(s).vec3(*m.gravity), s(self._ground[0]), s(self._ground[1]), s(self._ground[2]),
                 m.colliders,
                 start, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed), s(plastic_h),
-                first,
+                predicting,
                 state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
                 self.vertex_goal_sum, self._x_old, self._v_extra, *self._frame_out,
                 d.centroid, d.apq, d.rotation, d.transform, d.goal,
@@ -315,7 +316,7 @@ class Solver:
         launch = self._record
         # Per projection: the step kernel (the prediction in the first, recorded by
         # _shard_launches), then the contacts; last, the velocity of what they moved.
-        out = {"project": self._step_launches(state, first=0), "final": [], "iterations": []}
+        out = {"project": self._step_launches(state, predicting=0), "final": [], "iterations": []}
         for start, count in self.shards:
             inputs = [m.object_vertex_start, start, s(self.dt), self._object_n, state.x, state.v,
                       self._x_old, self._v_extra]  # fmt: skip
