@@ -183,6 +183,34 @@ def test_pile_of_spheres_comes_to_rest(substeps):
     assert np.abs(v).max() < 0.05, np.abs(v).max()
 
 
+def test_projections_do_not_stiffen_the_material():
+    # A collision substep makes `iterations` projections of alpha_k each,
+    # 1 - (1 - alpha_k)^N = alpha: a stretched box released alone (nothing to
+    # touch) springs back as with one projection. Measured at 8 substeps over
+    # 40 substeps: 0.8 mm apart at 4 projections, against 39 mm with alpha in
+    # every projection, for a swing of 85 mm.
+    box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
+
+    def extent(iterations):
+        b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
+        b.set_collisions(thickness=THICKNESS, iterations=iterations)
+        b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=0.0))
+        model = b.finalize("cpu", precision="float64")
+        state = model.state()
+        state.set_positions(state.positions() * np.array([1.3, 1.0, 1.0]))
+        solver = Solver(model, 1.0 / 480)
+        out = []
+        for _ in range(40):
+            solver.step(state)
+            out.append(state.positions()[:, 0].max())
+        return np.array(out)
+
+    one, four = extent(1), extent(4)
+    swing = one.max() - one.min()
+    assert swing > 0.05, swing
+    assert np.abs(four - one).max() < 0.05 * swing, (np.abs(four - one).max(), swing)
+
+
 def test_pinned_object_holds_what_rests_on_it():
     # A slab with every vertex pinned is anchored: the contacts' rigid-body
     # impulses must not move it (they did: treated as a free body of its mass,
