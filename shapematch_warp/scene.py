@@ -1,6 +1,6 @@
 """Scene files: TOML in, a validated :class:`Scene` out, and from it a :class:`Model`.
 
-A scene file has three parts; every key is optional unless marked, and an
+A scene file has these parts; every key is optional unless marked, and an
 unknown key anywhere is an error (so a typo never silently falls back to a
 default)::
 
@@ -19,6 +19,23 @@ default)::
     friction = 0.5            # Coulomb coefficient, >= 0
     half_size = 12.0          # half edge of the square drawn in USD [m]; display only
                               # (default: covers the objects' start positions)
+
+    [collisions]              # leave the table out: objects pass through each other
+    thickness = 0.01          # contact distance [m], >= 0
+    restitution = 0.2         # normal velocity kept after a bounce, in [0, 1]
+    friction = 0.5            # Coulomb coefficient, >= 0
+    resolution = 32           # signed distance grid nodes along a mesh's longest axis, 4..256
+    iterations = 2            # projections per substep, 1..16 (kernels/project.py)
+
+    [[colliders]]             # static scenery, one table each; type is required
+    type = "box"              # "plane" (point, normal), "sphere" (center, radius),
+                              # "box" (center, extents, rotation) or "mesh" (mesh, position,
+                              # rotation, scale, search: the depth behind its faces [m])
+    name = "floor"            # USD prim name (default: type_index)
+    center = [0, 0, -0.1]     # [m]
+    extents = [6, 6, 0.2]     # full edge lengths [m], or one number
+    restitution = 0.4
+    friction = 0.5
 
     [[objects]]               # one table per object (or grid of copies); at least one
     name = "ball"             # USD prim name, made valid and unique (default: primitive or file stem)
