@@ -350,6 +350,18 @@ def step_kernel(scalar, features: StepFeatures):
         return shift, t0, R, TL, TS, TX
 
     @wp.func
+    def rebase(o: int, first: vec3, inv_size: scalar, origin: wp.array(dtype=wp.vec3d)):
+        # Keeps object o's origin near it (float32 storage): moves it to the
+        # first vertex once that is more than REBASE_DISTANCE radii away.
+        # Returns the move, which the caller takes off the object's positions.
+        shift = vec3(scalar(0.0))
+        size = scalar(1.0) / inv_size
+        if wp.length(first) > scalar(REBASE_DISTANCE) * size:
+            shift = first
+            origin[o] = origin[o] + wp.vec3d(shift)
+        return shift
+
+    @wp.func
     def advance(
         xi: vec3,
         vi: vec3,
@@ -498,12 +510,8 @@ def step_kernel(scalar, features: StepFeatures):
                 # The prediction of a collision substep (see StepFeatures.project).
                 moved = vec3(scalar(0.0))
                 if wp.static(local):
-                    lead = vec3(x[start])
-                    size = scalar(1.0) / scalar(group_quad_inv_size[g0])
-                    if wp.length(lead) > scalar(REBASE_DISTANCE) * size:
-                        moved = lead
-                        origin[o] = origin[o] + wp.vec3d(moved)
-                        org = vec3(origin[o])
+                    moved = rebase(o, vec3(x[start]), scalar(group_quad_inv_size[g0]), origin)
+                    org = vec3(origin[o])
                 for i in range(start, end):
                     xi = vec3(x[i]) - moved
                     if wp.static(local):
@@ -666,13 +674,8 @@ def step_kernel(scalar, features: StepFeatures):
                         hi = wp.max(hi, xn)
         shift = vec3(scalar(0.0))
         if wp.static(local and not f.project):
-            # Keep the origin near the object: move it to the first vertex
-            # once that is more than REBASE_DISTANCE radii away.
-            first = vec3(x[start])
-            size = scalar(1.0) / scalar(group_quad_inv_size[g0])
-            if wp.length(first) > scalar(REBASE_DISTANCE) * size:
-                shift = first
-                origin[o] = origin[o] + wp.vec3d(shift)
+            shift = rebase(o, vec3(x[start]), scalar(group_quad_inv_size[g0]), origin)
+            if wp.length_sq(shift) > scalar(0.0):
                 for i in range(start, end):
                     x[i] = st.vec3(vec3(x[i]) - shift)
         if wp.static(f.collisions):
