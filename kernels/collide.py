@@ -43,7 +43,7 @@ import functools
 
 import warp as wp
 
-from .contact import collider_struct, static_response_func
+from .contact import NO_BOUNCE, collider_struct, static_response_func
 from .sdf import sdf_funcs
 from .types import types_for
 
@@ -375,8 +375,9 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
 
     v += dv + the rigid velocity change of the vertex's object
     (object_dv + object_dw × r, r from its centre of mass) and x += dx + h
-    times that rigid change, then the ground and static colliders again (a
-    push must not end below the ground).
+    times that rigid change, then the ground and static colliders again,
+    without bounce (a push must not end below the ground; a collision
+    substep's bounces are decided in its prediction).
     ``last``: also clear the pair counts (the substep's last iteration).
     """
     st = types_for(storage)
@@ -398,7 +399,6 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         # Step:
         object_offset: int,
         h: scalar,
-        bounce_speed: scalar,
         last: int,
         object_vertex_start: wp.array(dtype=wp.int32),
         # Buffers of every shard, [shards, V] and [shards, O]: the corrections are read, then
@@ -456,7 +456,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
                     org = vec3(origin[o])
                 xn, vn = static_response(
                     vec3(x[i]) + sdx, vec3(v[i]) + sdv, org, ground_height, ground_restitution,
-                    ground_friction, static_colliders, bounce_speed, h,
+                    ground_friction, static_colliders, scalar(NO_BOUNCE), h,
                 )  # fmt: skip
                 store(x, i, xn, org, ground_height)
                 v[i] = st.vec3(vn)

@@ -20,7 +20,7 @@ COLLIDER_SPHERE = 1
 COLLIDER_BOX = 2
 COLLIDER_MESH = 3
 # A bounce speed no contact reaches: the response stops the approach, never
-# reflects it (the projections of a collision substep, ``kernels/project.py``).
+# reflects it (a collision substep after its prediction, ``kernels/project.py``).
 NO_BOUNCE = 1.0e30
 COLLIDER_KINDS = {
     "plane": COLLIDER_PLANE,

@@ -27,7 +27,6 @@ import numpy as np
 import warp as wp
 
 from .kernels.collide import apply_kernel, collide_kernel, object_motion_kernel
-from .kernels.contact import NO_BOUNCE
 from .kernels.polar import POLAR_METHODS
 from .kernels.project import velocity_kernel
 from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
@@ -355,7 +354,7 @@ class Solver:
                     collide.append(launch(self._collide, count, inputs))
                     inputs = [
                         gh, ge, gf, m.colliders,
-                        first, s(self.dt), s(NO_BOUNCE), int(it == CONTACT_ITERATIONS),
+                        first, s(self.dt), int(it == CONTACT_ITERATIONS),
                         m.object_vertex_start,
                         self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_dw,
                         self._object_n, self._object_com,
