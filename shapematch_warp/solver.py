@@ -260,21 +260,29 @@ class Solver:
             return [self.kernel]
         return [self.kernel, self._final_velocity, self._count, self._collide, self._apply, self._motion]
 
-    def _shard_launches(self, state: State) -> list:
-        """Recorded step launches of every shard, bound to ``state``'s arrays (cached).
+    @staticmethod
+    def _state_key(state: State) -> tuple:
+        return (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
 
-        For a collision substep, the first projection's (with the prediction);
-        the other stages are in ``self._launches[key][2]`` (:meth:`_contact_launches`).
+    def _recorded(self, state: State) -> list:
+        """[step launches of every shard, state, other collision stages or None], bound to ``state`` (cached).
+
+        The step launches are, for a collision substep, the first projection's
+        (with the prediction); the other stages are :meth:`_contact_launches`'.
         """
-        key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
-        launches = self._launches.get(key)
-        if launches is None:
+        key = self._state_key(state)
+        entry = self._launches.get(key)
+        if entry is None:
             projecting = self._contacts is not None
             steps = self._step_launches(state, predicting=1 if projecting else 0)
             contact = self._contact_launches(state) if projecting else None
             # Keep the state alive with its launches, so that its ids are not reused.
-            self._launches[key] = launches = [steps, state, contact]
-        return launches[0]
+            self._launches[key] = entry = [steps, state, contact]
+        return entry
+
+    def _shard_launches(self, state: State) -> list:
+        """Recorded step launches of every shard, bound to ``state``'s arrays (cached)."""
+        return self._recorded(state)[0]
 
     def _step_launches(self, state: State, predicting: int) -> list:
         """Recorded step-kernel launches of every shard (``predicting``: with the collision prediction)."""
@@ -370,9 +378,7 @@ class Solver:
         return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True)
 
     def _substep_with_contacts(self, state: State) -> None:
-        steps = self._shard_launches(state)
-        key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
-        stages = self._launches[key][2]
+        steps, _state, stages = self._recorded(state)
         run = self._run_shards
         go = self._go
         contacts = 0.0
@@ -426,7 +432,7 @@ class Solver:
             for _ in range(substeps):
                 self._substep_with_contacts(state)
             return
-        key = (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic), substeps)
+        key = (*self._state_key(state), substeps)
         graphs = self._graphs.get(key)
         if graphs is None:
             launches = self._shard_launches(state)
