@@ -33,6 +33,14 @@ Steps 2-3 are relaxed (Jacobi) ``solver.CONTACT_ITERATIONS`` times per
 projection, each time with the objects' velocities taken afresh; the
 projections that follow carry the pushes to the whole of each object.
 
+The objects' rigid-body impulses are accumulated per pair over the substep
+(the normal one stays >= 0, the friction within Coulomb's cone of the
+total), and a pair that persists from the last substep starts from the
+impulses it ended with (:func:`carry_impulses_kernel`, then a restart pass
+before the first relaxation): at rest the relaxation only corrects what
+changed, instead of finding the whole load again every substep from a
+Jacobi sweep that shares each correction among the objects' pairs.
+
 B's shape is taken as its rest shape under its linear fit, moved by the
 nearest rest vertex's own displacement from that fit: a lookup that costs
 the same whatever the penetration depth, exact where B deforms smoothly
@@ -77,6 +85,85 @@ def pair_count_func(compute, shards: int):
 
 
 @functools.cache
+def impulse_struct(compute):
+    """Returns the Warp struct type holding the contact pairs' rigid-body impulses, in ``compute`` precision.
+
+    A pair is keyed by its vertex i of A (one pair per vertex: the first
+    partner's), with fields of shape [V]: ``normal`` [N s] and ``tangent``
+    [N s] (world), accumulated over the substep so far, ``partner`` (object B,
+    -1 for none); ``warm_normal``, ``warm_tangent`` and ``warm_partner``, the
+    same at the end of the last substep (where a pair persists, its
+    relaxation restarts from them). Per object, shape [O]: ``written`` (1 if
+    any of its vertices' entries is set this substep) and ``warm`` (1 if any
+    of its last-substep entries is set), so that :func:`carry_impulses_kernel`
+    visits only the vertices of objects in contact.
+    """
+    t = types_for(compute)
+
+    @wp.struct
+    class Impulses:
+        normal: wp.array(dtype=compute)
+        tangent: wp.array(dtype=t.vec3)
+        partner: wp.array(dtype=wp.int32)
+        warm_normal: wp.array(dtype=compute)
+        warm_tangent: wp.array(dtype=t.vec3)
+        warm_partner: wp.array(dtype=wp.int32)
+        written: wp.array(dtype=wp.int32)
+        warm: wp.array(dtype=wp.int32)
+
+    return Impulses
+
+
+def make_impulses(compute, vertex_count: int, object_count: int, device=None):
+    """Allocates an :func:`impulse_struct` with no pair set."""
+    t = types_for(compute)
+    out = impulse_struct(compute)()
+    out.normal = wp.zeros(vertex_count, dtype=compute, device=device)
+    out.tangent = wp.zeros(vertex_count, dtype=t.vec3, device=device)
+    out.partner = wp.full(vertex_count, -1, dtype=wp.int32, device=device)
+    out.warm_normal = wp.zeros(vertex_count, dtype=compute, device=device)
+    out.warm_tangent = wp.zeros(vertex_count, dtype=t.vec3, device=device)
+    out.warm_partner = wp.full(vertex_count, -1, dtype=wp.int32, device=device)
+    out.written = wp.zeros(object_count, dtype=wp.int32, device=device)
+    out.warm = wp.zeros(object_count, dtype=wp.int32, device=device)
+    return out
+
+
+@functools.cache
+def carry_impulses_kernel(compute):
+    """Returns the kernel that starts a substep's impulses; launch with dim = objects of a shard.
+
+    An object whose pairs set impulses in the last substep moves them to the
+    ``warm_*`` fields and clears its own; one whose last-substep entries are
+    older than that clears them (a pair restarts only from the substep just
+    before).
+    """
+    vec3 = types_for(compute).vec3
+    scalar = compute
+    Impulses = impulse_struct(compute)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def carry_impulses(object_vertex_start: wp.array(dtype=wp.int32), object_offset: int, impulses: Impulses):
+        o = wp.tid() + object_offset
+        if impulses.written[o] != 0:
+            for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
+                impulses.warm_normal[i] = impulses.normal[i]
+                impulses.warm_tangent[i] = impulses.tangent[i]
+                impulses.warm_partner[i] = impulses.partner[i]
+                impulses.normal[i] = scalar(0.0)
+                impulses.tangent[i] = vec3(scalar(0.0))
+                impulses.partner[i] = -1
+            impulses.written[o] = 0
+            impulses.warm[o] = 1
+        elif impulses.warm[o] != 0:
+            for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
+                impulses.warm_partner[i] = -1
+            impulses.warm[o] = 0
+
+    return carry_impulses
+
+
+@functools.cache
 def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     """Returns a narrow-phase kernel; launch with dim = objects of a shard.
 
@@ -118,19 +205,31 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       motion like any other correction of the substep;
     - object velocity (``object_dv``, ``object_dw``): the objects as rigid
       bodies (centre-of-mass velocity V, angular velocity ω = I⁻¹ L, from
-      :func:`object_motion_kernel`). Their approach at the contact point,
-      (V_A + ω_A × r_A - V_B - ω_B × r_B) · n, is stopped (or, faster than
-      the bounce speed in the ``first`` iteration, reflected with the
-      restitution) by an impulse through the point, with the rigid bodies'
-      inverse masses along n, and their sliding there by a tangential one of
-      at most ``friction`` x the normal one. A contact vertex alone is too
-      light to carry the objects above it: stopped only there, the next
-      substep's fit carries it back in. Through the point rather than between
-      the centres, an off-centre contact turns the objects as well: measured
-      on the sphere pile (4 seeds), creep in the third second at 2 substeps
-      38-71 mm between centres, 5-15 mm through the point. The apply pass also
-      moves the vertices by h times this velocity change, so that the stopped
-      approach does not sink into the substep's positions;
+      :func:`object_motion_kernel`). An impulse through the contact point,
+      with the rigid bodies' inverse masses along n, stops their approach
+      there, (V_A + ω_A × r_A - V_B - ω_B × r_B) · n (or, faster than the
+      bounce speed in the ``first`` relaxation, reflects it with the
+      restitution), and a tangential one their sliding. The pair's impulses
+      are accumulated over the substep (``impulses``, keyed by vertex i):
+      each pass adds 1 / max(n_A, n_B) of the step that would stop the
+      motion at the point alone, the normal total stays >= 0 and the
+      tangential total within ``friction`` x the normal total. In the
+      ``warm`` (restart) pass, a pair that had impulses at the end of the
+      last substep applies them and does nothing else. A contact vertex
+      alone is too light to carry the objects above it: stopped only
+      there, the next substep's fit carries it back in. Through the point
+      rather than between the centres, an off-centre contact turns the
+      objects as well: measured on the sphere pile (4 seeds), creep in the
+      third second at 2 substeps 38-71 mm between centres, 5-15 mm through
+      the point. Restarting from the last substep's impulses, with Coulomb
+      on the totals, measured over 8 jitter seeds, creep in the third
+      second: the pile at 16 substeps 1.8-14.6 mm (median 2.4), at 2
+      substeps 3.8-21 mm (median 8.4); when each pass started from zero
+      and stopped only what was still approaching, with a friction bound
+      from that pass alone: 3.4-28.6 mm (median 7.3) and 7.0-28.4 mm
+      (median 20). The 5-box stack at 2 substeps: 0.3 mm (was 0.5). The apply
+      pass also moves the vertices by h times this velocity change, so
+      that the stopped approach does not sink into the substep's positions;
     - vertex velocity (``dv``): what is left of the vertices' approach
       relative to their objects is stopped (all of it: capped at what had
       closed the gap, a resting pair kept part of the shape match's pull back
@@ -148,6 +247,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
     vec3, mat33 = t.vec3, t.mat33
     sample = sdf_funcs(scalar)
     pair_count = pair_count_func(compute, shards)
+    Impulses = impulse_struct(compute)
 
     @wp.func
     def inverse_mass_along(wa: scalar, wb: scalar, Ia: mat33, Ib: mat33, ra: vec3, rb: vec3, d: vec3):
@@ -156,6 +256,59 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         ka = wp.cross(ra, d)
         kb = wp.cross(rb, d)
         return wa + wb + wp.dot(ka, Ia * ka) + wp.dot(kb, Ib * kb)
+
+    @wp.func
+    def accumulate_impulse(
+        old_n: scalar,
+        old_t: vec3,
+        start_n: scalar,
+        start_t: vec3,
+        n: vec3,
+        u: vec3,
+        Vn: scalar,
+        gap: scalar,
+        bounce: int,
+        restitution: scalar,
+        friction: scalar,
+        share: scalar,
+        touching: bool,
+        wa: scalar,
+        wb: scalar,
+        Ia: mat33,
+        Ib: mat33,
+        ra: vec3,
+        rb: vec3,
+    ):
+        # The pair's accumulated normal and tangential impulse [N s] after this pass:
+        # from start_n >= 0 (the restart, last substep's), else from old_n / old_t
+        # by a step that stops the rigid motions' approach (Vn + gap: what would
+        # cross the thickness) and, in contact, their sliding, each time share
+        # of it (Jacobi: the objects' pairs all correct at once). The normal one
+        # stays >= 0 (it may give back what it pushed too much), the tangential
+        # one within friction x the normal one (Coulomb on the substep's totals).
+        new_n = old_n
+        new_t = old_t
+        if start_n >= scalar(0.0):
+            new_n = start_n
+            new_t = start_t
+        else:
+            target = -(Vn + gap)
+            if bounce != 0:
+                target = -(scalar(1.0) + restitution) * Vn
+            kn = inverse_mass_along(wa, wb, Ia, Ib, ra, rb, n)
+            new_n = wp.max(scalar(0.0), old_n + share * target / kn)
+            if touching or new_n > scalar(0.0):
+                ut = u - Vn * n
+                lu = wp.length(ut)
+                if lu > scalar(0.0):
+                    tdir = ut / lu
+                    kt = inverse_mass_along(wa, wb, Ia, Ib, ra, rb, tdir)
+                    new_t = new_t - (share * lu / kt) * tdir
+        new_t = new_t - wp.dot(new_t, n) * n  # in the contact's tangent plane now
+        lt = wp.length(new_t)
+        if lt > friction * new_n:
+            new_t = new_t * (friction * new_n / lt)
+        return new_n, new_t
 
     @wp.kernel(enable_backward=False, module="unique")
     def collide_objects(
@@ -201,6 +354,9 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         object_dv: wp.array2d(dtype=vec3),
         object_dw: wp.array2d(dtype=vec3),
         object_count: wp.array2d(dtype=scalar),
+        # The pairs' impulses (per vertex of A; written only by A's thread):
+        warm: int,
+        impulses: Impulses,
     ):
         a = wp.tid() + object_offset
         a0 = object_vertex_start[a]
@@ -336,31 +492,46 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     # The sliding is reduced in velocity as the positions
                                     # are; the push-out itself writes none.
                                     dvel = corr_t / h + dvn * n
-                                    if Vn_stop < scalar(0.0):
-                                        dVn = -Vn_stop
-                                        if first != 0 and -Vn > bounce_speed:
-                                            dVn = -(scalar(1.0) + restitution) * Vn
-                                        # A rigid-body impulse J at the contact point: the
-                                        # normal one stops the approach, the tangential one
-                                        # (Coulomb, at most friction x the normal one) the
-                                        # sliding of the rigid motions.
-                                        wa = object_inv_mass[a]
-                                        wb = object_inv_mass[b]
-                                        Ia = object_inertia_inv[a]
-                                        Ib = object_inertia_inv[b]
-                                        lam = dVn / inverse_mass_along(wa, wb, Ia, Ib, ra, rb, n)
-                                        J = lam * n
-                                        ut = u - Vn * n
-                                        lu = wp.length(ut)
-                                        if lu > scalar(0.0):
-                                            tdir = ut / lu
-                                            kt = inverse_mass_along(wa, wb, Ia, Ib, ra, rb, tdir)
-                                            J = J - wp.min(lu / kt, friction * lam) * tdir
-                                        J = J * (scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb)))
+                                    # The objects as rigid bodies: an impulse J through the
+                                    # contact point, accumulated over the substep and
+                                    # started from the pair's last one (see collide_kernel).
+                                    wa = object_inv_mass[a]
+                                    wb = object_inv_mass[b]
+                                    Ia = object_inertia_inv[a]
+                                    Ib = object_inertia_inv[b]
+                                    # Vertex i keeps one pair's impulses: its first partner's.
+                                    kept = impulses.partner[i] == b or impulses.partner[i] == -1
+                                    old_n = scalar(0.0)
+                                    old_t = vec3(scalar(0.0))
+                                    if kept:
+                                        old_n = impulses.normal[i]
+                                        old_t = impulses.tangent[i]
+                                    start_n = scalar(-1.0)  # < 0: solve, do not restart
+                                    start_t = vec3(scalar(0.0))
+                                    if warm != 0:
+                                        if kept and impulses.warm_partner[i] == b:
+                                            start_n = impulses.warm_normal[i]
+                                            start_t = impulses.warm_tangent[i]
+                                    if warm == 0 or start_n >= scalar(0.0):
+                                        bounce = int(first != 0 and -Vn > bounce_speed)
+                                        share_ab = scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb))
+                                        new_n, new_t = accumulate_impulse(
+                                            old_n, old_t, start_n, start_t, n, u, Vn, gap, bounce,
+                                            restitution, friction, share_ab, depth > scalar(0.0),
+                                            wa, wb, Ia, Ib, ra, rb,
+                                        )  # fmt: skip
+                                        if kept:
+                                            impulses.normal[i] = new_n
+                                            impulses.tangent[i] = new_t
+                                            impulses.partner[i] = b
+                                            impulses.written[a] = 1
+                                        J = (new_n - old_n) * n + (new_t - old_t)
                                         wp.atomic_add(object_dv, shard, a, wa * J)
                                         wp.atomic_add(object_dv, shard, b, -wb * J)
                                         wp.atomic_add(object_dw, shard, a, Ia * wp.cross(ra, J))
                                         wp.atomic_add(object_dw, shard, b, -(Ib * wp.cross(rb, J)))
+                                    if warm != 0:
+                                        continue  # the restart moves the objects only
                                     wp.atomic_add(dx, shard, i, wi * corr)
                                     wp.atomic_add(dx, shard, j, -wj * corr)
                                     wp.atomic_add(dv, shard, i, wi * dvel)

@@ -26,7 +26,13 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .kernels.collide import apply_kernel, collide_kernel, object_motion_kernel
+from .kernels.collide import (
+    apply_kernel,
+    carry_impulses_kernel,
+    collide_kernel,
+    make_impulses,
+    object_motion_kernel,
+)
 from .kernels.polar import POLAR_METHODS
 from .kernels.project import velocity_kernel
 from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
@@ -236,6 +242,7 @@ class Solver:
             self._object_com = wp.zeros(m.object_count, dtype=ct.vec3)
             self._object_inertia_inv = wp.zeros(m.object_count, dtype=ct.mat33)
             self._object_dw = wp.zeros((k, m.object_count), dtype=ct.vec3)
+            self._impulses = make_impulses(self._compute, m.vertex_count, m.object_count)
             # The objects' inverse masses for the rigid-body contact impulses: an
             # object with pinned vertices is anchored (0), its pins hold it.
             pinned = np.zeros(m.object_count, dtype=bool)
@@ -252,13 +259,15 @@ class Solver:
         self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
         self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
         self._apply = apply_kernel(m.scalar, self._compute, len(self.shards), ground, colliders)
+        self._carry = carry_impulses_kernel(self._compute)
 
     @property
     def substep_kernels(self) -> list:
         """Every kernel a substep launches (the step kernel first)."""
         if self._contacts is None:
             return [self.kernel]
-        return [self.kernel, self._final_velocity, self._count, self._collide, self._apply, self._motion]
+        stages = [self._final_velocity, self._count, self._collide, self._apply, self._motion, self._carry]
+        return [self.kernel, *stages]
 
     @staticmethod
     def _state_key(state: State) -> tuple:
@@ -328,14 +337,21 @@ class Solver:
             inputs = [m.object_vertex_start, start, s(self.dt), self._object_n, state.x, state.v,
                       self._x_old, self._v_extra]  # fmt: skip
             out["final"].append(launch(self._final_velocity, count, inputs))
+        out["carry"] = [
+            launch(self._carry, count, [m.object_vertex_start, first, self._impulses])
+            for first, count in self.shards
+        ]
         for projection in range(self.iterations):
+            # The first projection's relaxation restarts from the last substep's
+            # impulses (a pass that only applies them), then relaxes.
+            passes = ([True] if projection == 0 else []) + [False] * CONTACT_ITERATIONS
             count_pass, relaxation = [], []
-            for it in range(CONTACT_ITERATIONS + 1):
+            for p, restart in enumerate(passes):
                 motion, collide, apply = [], [], []
+                # Bounces only in the first relaxation of the first projection (the
+                # approach they reflect is the prediction's).
+                bounce = int(projection == 0 and p == 1)
                 for k, (first, count) in enumerate(self.shards):
-                    # Bounces only in the first relaxation of the first projection (the
-                    # approach they reflect is the prediction's).
-                    bounce = int(it == 1 and projection == 0)
                     inputs = [
                         m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
                         m.grid_offset, m.grid_distance, m.grid_nearest, self._object_inv_mass, m.vertex_mass,
@@ -345,16 +361,15 @@ class Solver:
                         state.x, state.v, state.origin, lower, upper, center, frame, self._object_velocity,
                         self._object_omega, self._object_com, self._object_inertia_inv,
                         k, self._contact_dx, self._contact_dv, self._contact_n, self._object_dv,
-                        self._object_dw, self._object_n,
+                        self._object_dw, self._object_n, int(restart), self._impulses,
                     ]  # fmt: skip
-                    if it == 0:
+                    if p == 0:
                         count_pass.append(launch(self._count, count, inputs))
-                        continue
-                    # The objects' motions afresh each iteration (the last one's exchange moved
+                    # The objects' motions afresh each pass (the last one's exchange moved
                     # them); their inertia once per projection.
                     per_object = [
                         m.object_vertex_start, m.vertex_mass, self._object_inv_mass, first, self._object_n,
-                        int(it == 1),
+                        int(p == 0),
                         state.x, state.v,
                         self._object_velocity, self._object_omega, self._object_com, self._object_inertia_inv,
                     ]  # fmt: skip
@@ -362,15 +377,14 @@ class Solver:
                     collide.append(launch(self._collide, count, inputs))
                     inputs = [
                         gh, ge, gf, m.colliders,
-                        first, s(self.dt), int(it == CONTACT_ITERATIONS),
+                        first, s(self.dt), int(p == len(passes) - 1),
                         m.object_vertex_start,
                         self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_dw,
                         self._object_n, self._object_com,
                         state.x, state.v, state.origin,
                     ]  # fmt: skip
                     apply.append(launch(self._apply, count, inputs))
-                if it > 0:
-                    relaxation.append((motion, collide, apply))
+                relaxation.append((motion, collide, apply))
             out["iterations"].append((count_pass, relaxation))
         return out
 
@@ -383,6 +397,7 @@ class Solver:
         go = self._go
         contacts = 0.0
         t0 = time.perf_counter()
+        run(go, stages["carry"])
         for k, (count_pass, relaxation) in enumerate(stages["iterations"]):
             run(go, steps if k == 0 else stages["project"])
             t1 = time.perf_counter()

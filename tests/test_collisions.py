@@ -138,14 +138,10 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but it is still settling: it creeps 27 mm in the "
-            "third second (centres up to 0.012 m/s, vmax 0.12 m/s; as much with friction 2 or 8 projections)",
+            "the pile stays apart and inside its box, but it still creeps: 8.4 mm in the third second "
+            "(centres up to 0.006 m/s, vmax 0.011 m/s; 4-21 mm over 8 jitter seeds)",
         ),
-        _known(
-            16,
-            "the pile stays apart and inside its box, but it is still settling: it creeps 29 mm in the "
-            "third second (centres up to 0.009 m/s, vmax 0.023 m/s)",
-        ),
+        16,
     ],
 )
 def test_pile_of_spheres_comes_to_rest(substeps):
