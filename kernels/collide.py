@@ -224,7 +224,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       the point. Restarting from the last substep's impulses, with Coulomb
       on the totals, measured over 8 jitter seeds, creep in the third
       second: the pile at 16 substeps 1.8-14.6 mm (median 2.4), at 2
-      substeps 3.8-21 mm (median 8.4); when each pass started from zero
+      substeps 3.8-21 mm (median 8.5); when each pass started from zero
       and stopped only what was still approaching, with a friction bound
       from that pass alone: 3.4-28.6 mm (median 7.3) and 7.0-28.4 mm
       (median 20). The 5-box stack at 2 substeps: 0.3 mm (was 0.5). The apply
