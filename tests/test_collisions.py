@@ -240,6 +240,79 @@ def test_pinned_object_holds_what_rests_on_it():
     assert np.abs(x2[box_x] - x1[box_x]).max() < 1e-3, np.abs(x2[box_x] - x1[box_x]).max()
 
 
+@pytest.mark.parametrize("substeps", [2, 16])
+def test_contact_impulses_carry_a_resting_load(substeps):
+    # A box at rest on an anchored slab tilted by 20 degrees (friction 0.8 >
+    # tan 20 degrees). Over a substep the pairs' accumulated rigid-body
+    # impulses must carry the box's weight: the normal ones its component
+    # across the slope, the friction ones most of its pull down the slope,
+    # pointing up it, every one within Coulomb's cone. Measured: normal 0.96 /
+    # 1.03 of M g h cos 20 at 2 / 16 substeps, friction 0.85 / 0.71 of
+    # M g h sin 20 (the vertices' own friction carries the rest).
+    slab = make_primitive("box", extents=[2.0, 2.0, 0.2], subdivisions=20)
+    box = make_primitive("box", extents=[0.3, 0.3, 0.3], subdivisions=2)
+    b = ModelBuilder()
+    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.8)
+    tilt = np.radians(20.0)
+    q = (np.sin(tilt / 2), 0.0, 0.0, np.cos(tilt / 2))
+    b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=3e4), rotation=q,
+                 pinned=np.arange(len(slab.vertices)))  # fmt: skip
+    normal = np.array([0.0, -np.sin(tilt), np.cos(tilt)])
+    uphill = np.array([0.0, np.cos(tilt), np.sin(tilt)])
+    b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=3.0),
+                 position=tuple(normal * (0.1 + 0.15 + 0.012)), rotation=q)  # fmt: skip
+    model = b.finalize("cpu")
+    h = 1.0 / (60 * substeps)
+    solver = Solver(model, h, threads=1)
+    solver.advance(model.state(), 60 * substeps)  # 1 s to settle
+    slab_x, box_x = _slices(model)
+    weight = model.vertex_mass.numpy()[box_x].astype(np.float64).sum() * 9.81 * h
+    imp = solver._impulses
+    n = imp.normal.numpy().astype(np.float64)
+    t = imp.tangent.numpy().astype(np.float64)
+    partner = imp.partner.numpy()
+    on_box = np.zeros(len(n), dtype=bool)
+    on_box[box_x] = partner[box_x] == 0  # the box's vertices in the slab
+    on_slab = np.zeros(len(n), dtype=bool)
+    on_slab[slab_x] = partner[slab_x] == 1  # the slab's vertices in the box (impulses on the slab)
+    assert on_box.sum() > 0 and on_slab.sum() > 0
+    across = n[on_box].sum() + n[on_slab].sum()
+    along = t[on_box].sum(0) - t[on_slab].sum(0)
+    assert abs(across / (weight * np.cos(tilt)) - 1.0) < 0.1, across / (weight * np.cos(tilt))
+    assert along @ uphill > 0.5 * weight * np.sin(tilt), (along @ uphill) / (weight * np.sin(tilt))
+    assert np.linalg.norm(along - (along @ uphill) * uphill) < 0.2 * np.linalg.norm(along)
+    kept = partner >= 0
+    assert np.all(np.linalg.norm(t[kept], axis=1) <= 0.8 * n[kept] * (1 + 1e-5) + 1e-12)
+
+
+def test_impulses_restart_only_from_the_last_substep():
+    # carry_impulses_kernel: an object whose pairs wrote impulses moves them to
+    # the warm fields and clears its own; one whose warm entries are from the
+    # substep before the last forgets them (a pair that let go and touches
+    # again starts from zero, not from an old bounce).
+    from shapematch_warp.kernels.collide import carry_impulses_kernel, make_impulses
+
+    start = wp.array([0, 2, 3], dtype=wp.int32, device="cpu")
+    imp = make_impulses(wp.float32, 3, 2, device="cpu")
+    imp.normal.assign(np.array([1.0, 2.0, 3.0], dtype=np.float32))
+    imp.tangent.assign(np.array([[0.1, 0, 0], [0, 0.2, 0], [0, 0, 0.3]], dtype=np.float32))
+    imp.partner.assign(np.array([1, -1, 0], dtype=np.int32))
+    imp.written.assign(np.array([1, 0], dtype=np.int32))  # object 1's entry was never written
+
+    def carry():
+        wp.launch(carry_impulses_kernel(wp.float32), dim=2, inputs=[start, 0, imp], device="cpu")
+
+    carry()
+    assert imp.warm_normal.numpy()[:2].tolist() == [1.0, 2.0]
+    assert imp.warm_partner.numpy().tolist() == [1, -1, -1]
+    assert np.allclose(imp.warm_tangent.numpy()[0], [0.1, 0.0, 0.0])
+    assert imp.normal.numpy()[:2].tolist() == [0.0, 0.0] and imp.partner.numpy()[:2].tolist() == [-1, -1]
+    assert imp.written.numpy().tolist() == [0, 0] and imp.warm.numpy().tolist() == [1, 0]
+    carry()  # a substep without pairs: the warm entries are now too old
+    assert imp.warm_partner.numpy().tolist() == [-1, -1, -1]
+    assert imp.warm.numpy().tolist() == [0, 0]
+
+
 @pytest.mark.parametrize("precision", ["float32", "float64"])
 def test_object_motion_matches_numpy(precision):
     # The rigid motion the object-level contact response works with: centre of
