@@ -207,24 +207,31 @@ def test_projections_do_not_stiffen_the_material():
     assert np.abs(four - one).max() < 0.05 * swing, (np.abs(four - one).max(), swing)
 
 
-def test_pinned_object_holds_what_rests_on_it():
-    # A slab with every vertex pinned is anchored: the contacts' rigid-body
-    # impulses must not move it (they did: treated as a free body of its mass,
-    # a pinned slab under a resting box sank at 67 mm/s at 2 substeps, the box
-    # with it), and a box resting on it tilted by 20 degrees with friction 0.8
-    # (> tan 20 degrees) stays put.
+def _box_on_pinned_slab(tilt: float):
+    """A soft 0.3 m box on a 2 m slab with every vertex pinned, both tilted by ``tilt`` [rad] about x.
+
+    Friction 0.8. Returns the model (slab first) and the slab's unit normal.
+    """
     slab = make_primitive("box", extents=[2.0, 2.0, 0.2], subdivisions=20)
     box = make_primitive("box", extents=[0.3, 0.3, 0.3], subdivisions=2)
     b = ModelBuilder()
     b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.8)
-    tilt = np.radians(20.0)
     q = (np.sin(tilt / 2), 0.0, 0.0, np.cos(tilt / 2))
     b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=3e4), rotation=q,
                  pinned=np.arange(len(slab.vertices)))  # fmt: skip
     normal = np.array([0.0, -np.sin(tilt), np.cos(tilt)])
     b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=3.0),
                  position=tuple(normal * (0.1 + 0.15 + 0.012)), rotation=q)  # fmt: skip
-    model = b.finalize("cpu")
+    return b.finalize("cpu"), normal
+
+
+def test_pinned_object_holds_what_rests_on_it():
+    # A slab with every vertex pinned is anchored: the contacts' rigid-body
+    # impulses must not move it (they did: treated as a free body of its mass,
+    # a pinned slab under a resting box sank at 67 mm/s at 2 substeps, the box
+    # with it), and a box resting on it tilted by 20 degrees with friction 0.8
+    # (> tan 20 degrees) stays put.
+    model, normal = _box_on_pinned_slab(np.radians(20.0))
     slab_x, box_x = _slices(model)
     state = model.state()
     x0 = state.positions()
@@ -249,19 +256,9 @@ def test_contact_impulses_carry_a_resting_load(substeps):
     # pointing up it, every one within Coulomb's cone. Measured: normal 0.96 /
     # 1.03 of M g h cos 20 at 2 / 16 substeps, friction 0.85 / 0.71 of
     # M g h sin 20 (the vertices' own friction carries the rest).
-    slab = make_primitive("box", extents=[2.0, 2.0, 0.2], subdivisions=20)
-    box = make_primitive("box", extents=[0.3, 0.3, 0.3], subdivisions=2)
-    b = ModelBuilder()
-    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.8)
     tilt = np.radians(20.0)
-    q = (np.sin(tilt / 2), 0.0, 0.0, np.cos(tilt / 2))
-    b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=3e4), rotation=q,
-                 pinned=np.arange(len(slab.vertices)))  # fmt: skip
-    normal = np.array([0.0, -np.sin(tilt), np.cos(tilt)])
+    model, _normal = _box_on_pinned_slab(tilt)
     uphill = np.array([0.0, np.cos(tilt), np.sin(tilt)])
-    b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=3.0),
-                 position=tuple(normal * (0.1 + 0.15 + 0.012)), rotation=q)  # fmt: skip
-    model = b.finalize("cpu")
     h = 1.0 / (60 * substeps)
     solver = Solver(model, h, threads=1)
     solver.advance(model.state(), 60 * substeps)  # 1 s to settle
