@@ -90,8 +90,9 @@ def impulse_struct(compute):
 
     A pair is keyed by its vertex i of A (one pair per vertex: the first
     partner's), with fields of shape [V]: ``normal`` [N s] and ``tangent``
-    [N s] (world), accumulated over the substep so far, ``partner`` (object B,
-    -1 for none); ``warm_normal``, ``warm_tangent`` and ``warm_partner``, the
+    [N s] (world), accumulated over the substep so far (from after the impact,
+    for a pair that approached faster than the bounce speed), ``partner``
+    (object B, -1 for none); ``warm_normal``, ``warm_tangent`` and ``warm_partner``, the
     same at the end of the last substep (where a pair persists, its
     relaxation restarts from them). Per object, shape [O]: ``written`` (1 if
     any of its vertices' entries is set this substep) and ``warm`` (1 if any
@@ -520,12 +521,18 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                             restitution, friction, share_ab, depth > scalar(0.0),
                                             wa, wb, Ia, Ib, ra, rb,
                                         )  # fmt: skip
+                                        J = (new_n - old_n) * n + (new_t - old_t)
                                         if kept:
+                                            if bounce != 0:
+                                                # An impact: its impulse is applied, not kept
+                                                # (restarting from it would launch the objects
+                                                # apart again); what follows accumulates anew.
+                                                new_n = scalar(0.0)
+                                                new_t = vec3(scalar(0.0))
                                             impulses.normal[i] = new_n
                                             impulses.tangent[i] = new_t
                                             impulses.partner[i] = b
                                             impulses.written[a] = 1
-                                        J = (new_n - old_n) * n + (new_t - old_t)
                                         wp.atomic_add(object_dv, shard, a, wa * J)
                                         wp.atomic_add(object_dv, shard, b, -wb * J)
                                         wp.atomic_add(object_dw, shard, a, Ia * wp.cross(ra, J))

@@ -282,6 +282,41 @@ def test_contact_impulses_carry_a_resting_load(substeps):
     assert np.all(np.linalg.norm(t[kept], axis=1) <= 0.8 * n[kept] * (1 + 1e-5) + 1e-12)
 
 
+@pytest.mark.parametrize("substeps", [2, 8])
+def test_an_inelastic_impact_does_not_bounce(substeps):
+    # A rigid ball dropped from 2 to 20 cm onto an anchored slab with
+    # restitution 0 lands, does not rise again and rests at the contact
+    # thickness. When a pair restarted from its impact's impulses, the ball
+    # rebounded 6.9 mm (8 substeps) and 7.7 mm (2), or hovered on the
+    # re-applied impulse 5.6-6.3 mm above the contact band and never landed
+    # (the 5.1 cm drop at 8 substeps, the 20.1 cm one at 2). Measured now:
+    # rises <= 0.3 mm while it settles, rest within 0.5 mm of the thickness.
+    ball = make_primitive("icosphere", subdivisions=2, radius=0.2)
+    slab = make_primitive("box", extents=[1.0, 1.0, 0.2], subdivisions=4)
+    for drop in (0.02, 0.051, 0.1, 0.201):
+        b = ModelBuilder()
+        b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.5)
+        b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=1e5),
+                     position=(0.0, 0.0, 0.1), pinned=np.arange(len(slab.vertices)))  # fmt: skip
+        b.add_object(ball.vertices, ball.faces, Material(model="rigid", stiffness=1e5),
+                     position=(0.0, 0.0, 0.4 + THICKNESS + drop))  # fmt: skip
+        model = b.finalize("cpu")
+        state = model.state()
+        solver = Solver(model, 1.0 / (60 * substeps))
+        ball_x = _slices(model)[1]
+        low = []
+        for _ in range(60 * substeps):  # 1 s
+            solver.step(state)
+            low.append(state.positions()[ball_x][:, 2].min())
+        low = np.array(low)
+        band = low < 0.2 + 1.5 * THICKNESS  # within the pairs' reach of the slab's top
+        assert band.any(), (drop, low.min())
+        after = low[int(np.argmax(band)) :]
+        rise = (after - np.minimum.accumulate(after)).max()
+        assert rise < 1e-3, (drop, rise)
+        assert abs(low[-1] - (0.2 + THICKNESS)) < 1.5e-3, (drop, low[-1])
+
+
 def test_impulses_restart_only_from_the_last_substep():
     # carry_impulses_kernel: an object whose pairs wrote impulses moves them to
     # the warm fields and clears its own; one whose warm entries are from the
