@@ -224,11 +224,16 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
       third second at 2 substeps 38-71 mm between centres, 5-15 mm through
       the point. Restarting from the last substep's impulses, with Coulomb
       on the totals, measured over 8 jitter seeds, creep in the third
-      second: the pile at 16 substeps 1.8-14.6 mm (median 2.4), at 2
-      substeps 3.8-21 mm (median 8.5); when each pass started from zero
-      and stopped only what was still approaching, with a friction bound
-      from that pass alone: 3.4-28.6 mm (median 7.3) and 7.0-28.4 mm
-      (median 20). The 5-box stack at 2 substeps: 0.3 mm (was 0.5). The apply
+      second: the pile at 16 substeps 1.9-40.7 mm (median 3.8, 5 of 8
+      drops at rest), at 2 substeps 5.5-20.4 mm (median 9.2); when each
+      pass started from zero and stopped only what was still approaching,
+      with a friction bound from that pass alone: 3.4-28.6 mm (median 7.3,
+      2 of 8) and 7.0-28.4 mm (median 20). The 5-box stack at 2 substeps:
+      0.6 mm (was 0.5). In the ``first`` relaxation, a pair approaching
+      faster than the bounce speed (an impact) applies its impulse but
+      restarts its accumulation after it: carried into the next substep,
+      an impact's impulse relaunched a ball dropped with restitution 0
+      by 7 mm. The apply
       pass also moves the vertices by h times this velocity change, so
       that the stopped approach does not sink into the substep's positions;
     - vertex velocity (``dv``): what is left of the vertices' approach

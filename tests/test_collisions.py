@@ -138,8 +138,8 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but it still creeps: 8.4 mm in the third second "
-            "(centres up to 0.006 m/s, vmax 0.011 m/s; 4-21 mm over 8 jitter seeds)",
+            "the pile stays apart and inside its box, but it still creeps: 20 mm in the third second "
+            "(centres up to 0.024 m/s, vmax 0.080 m/s; 5.5-20 mm over 8 jitter seeds)",
         ),
         16,
     ],
