@@ -264,11 +264,19 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         return wa + wb + wp.dot(ka, Ia * ka) + wp.dot(kb, Ib * kb)
 
     @wp.func
+    def in_cone(new_n: scalar, t: vec3, n: vec3, friction: scalar):
+        # The tangential impulse t in the contact's tangent plane now, within
+        # friction x the normal one (Coulomb on the substep's totals).
+        new_t = t - wp.dot(t, n) * n
+        lt = wp.length(new_t)
+        if lt > friction * new_n:
+            new_t = new_t * (friction * new_n / lt)
+        return new_t
+
+    @wp.func
     def accumulate_impulse(
         old_n: scalar,
         old_t: vec3,
-        start_n: scalar,
-        start_t: vec3,
         n: vec3,
         u: vec3,
         Vn: scalar,
@@ -285,36 +293,25 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         ra: vec3,
         rb: vec3,
     ):
-        # The pair's accumulated normal and tangential impulse [N s] after this pass:
-        # from start_n >= 0 (the restart, last substep's), else from old_n / old_t
-        # by a step that stops the rigid motions' approach (Vn + gap: what would
-        # cross the thickness) and, in contact, their sliding, each time share
-        # of it (Jacobi: the objects' pairs all correct at once). The normal one
-        # stays >= 0 (it may give back what it pushed too much), the tangential
-        # one within friction x the normal one (Coulomb on the substep's totals).
-        new_n = old_n
+        # The pair's accumulated normal and tangential impulse [N s] after this pass,
+        # from old_n / old_t by a step that stops the rigid motions' approach (Vn +
+        # gap: what would cross the thickness) and, in contact, their sliding, each
+        # time share of it (Jacobi: the objects' pairs all correct at once). The
+        # normal one stays >= 0 (it may give back what it pushed too much).
+        target = -(Vn + gap)
+        if bounce != 0:
+            target = -(scalar(1.0) + restitution) * Vn
+        kn = inverse_mass_along(wa, wb, Ia, Ib, ra, rb, n)
+        new_n = wp.max(scalar(0.0), old_n + share * target / kn)
         new_t = old_t
-        if start_n >= scalar(0.0):
-            new_n = start_n
-            new_t = start_t
-        else:
-            target = -(Vn + gap)
-            if bounce != 0:
-                target = -(scalar(1.0) + restitution) * Vn
-            kn = inverse_mass_along(wa, wb, Ia, Ib, ra, rb, n)
-            new_n = wp.max(scalar(0.0), old_n + share * target / kn)
-            if touching or new_n > scalar(0.0):
-                ut = u - Vn * n
-                lu = wp.length(ut)
-                if lu > scalar(0.0):
-                    tdir = ut / lu
-                    kt = inverse_mass_along(wa, wb, Ia, Ib, ra, rb, tdir)
-                    new_t = new_t - (share * lu / kt) * tdir
-        new_t = new_t - wp.dot(new_t, n) * n  # in the contact's tangent plane now
-        lt = wp.length(new_t)
-        if lt > friction * new_n:
-            new_t = new_t * (friction * new_n / lt)
-        return new_n, new_t
+        if touching or new_n > scalar(0.0):
+            ut = u - Vn * n
+            lu = wp.length(ut)
+            if lu > scalar(0.0):
+                tdir = ut / lu
+                kt = inverse_mass_along(wa, wb, Ia, Ib, ra, rb, tdir)
+                new_t = new_t - (share * lu / kt) * tdir
+        return new_n, in_cone(new_n, new_t, n, friction)
 
     @wp.kernel(enable_backward=False, module="unique")
     def collide_objects(
@@ -467,11 +464,9 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     # within this substep is stopped.
                                     depth = wp.max(scalar(0.0), thickness - phi)
                                     gap = wp.max(scalar(0.0), phi - thickness) / h
-                                    vrel = vec3(v[i]) - vec3(v[j])
-                                    vn = wp.dot(vrel, n)
                                     # Velocity: the approach of the objects' rigid motions
                                     # at the contact point is stopped between the objects
-                                    # (below), what is left of the vertices' approach
+                                    # (first), what is left of the vertices' approach
                                     # between the two vertices (all of it, or beyond the
                                     # thickness all that would cross it).
                                     ra = vec3(x[i]) - object_com[a]
@@ -482,22 +477,6 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                         object_velocity[b] + wp.cross(object_omega[b], rb)
                                     )
                                     Vn = wp.dot(u, n)
-                                    Vn_stop = wp.min(scalar(0.0), Vn + gap)
-                                    vn_own = vn - Vn_stop
-                                    dvn = wp.max(scalar(0.0), -vn_own - gap)
-                                    # Coulomb, position form: the normal correction (the
-                                    # push-out, or the approach stopped over the substep)
-                                    # bounds the tangential one.
-                                    normal = wp.max(depth, h * (dvn - Vn_stop))
-                                    dt = h * (vrel - vn * n)
-                                    lt = wp.length(dt)
-                                    corr_t = vec3(scalar(0.0))
-                                    if lt > scalar(0.0):
-                                        corr_t = -dt * wp.min(scalar(1.0), friction * normal / lt)
-                                    corr = depth * n + corr_t
-                                    # The sliding is reduced in velocity as the positions
-                                    # are; the push-out itself writes none.
-                                    dvel = corr_t / h + dvn * n
                                     # The objects as rigid bodies: an impulse J through the
                                     # contact point, accumulated over the substep and
                                     # started from the pair's last one (see collide_kernel).
@@ -512,20 +491,25 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     if kept:
                                         old_n = impulses.normal[i]
                                         old_t = impulses.tangent[i]
-                                    start_n = scalar(-1.0)  # < 0: solve, do not restart
-                                    start_t = vec3(scalar(0.0))
+                                    apply_J = warm == 0
+                                    new_n = old_n
+                                    new_t = old_t
+                                    bounce = int(0)
                                     if warm != 0:
+                                        # The restart: the pair's impulses at the end of the
+                                        # last substep, in this contact's frame.
                                         if kept and impulses.warm_partner[i] == b:
-                                            start_n = impulses.warm_normal[i]
-                                            start_t = impulses.warm_tangent[i]
-                                    if warm == 0 or start_n >= scalar(0.0):
+                                            apply_J = True
+                                            new_n = impulses.warm_normal[i]
+                                            new_t = in_cone(new_n, impulses.warm_tangent[i], n, friction)
+                                    else:
                                         bounce = int(first != 0 and -Vn > bounce_speed)
                                         share_ab = scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb))
                                         new_n, new_t = accumulate_impulse(
-                                            old_n, old_t, start_n, start_t, n, u, Vn, gap, bounce,
-                                            restitution, friction, share_ab, depth > scalar(0.0),
-                                            wa, wb, Ia, Ib, ra, rb,
+                                            old_n, old_t, n, u, Vn, gap, bounce, restitution, friction,
+                                            share_ab, depth > scalar(0.0), wa, wb, Ia, Ib, ra, rb,
                                         )  # fmt: skip
+                                    if apply_J:
                                         J = (new_n - old_n) * n + (new_t - old_t)
                                         if kept:
                                             if bounce != 0:
@@ -544,6 +528,24 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                         wp.atomic_add(object_dw, shard, b, -(Ib * wp.cross(rb, J)))
                                     if warm != 0:
                                         continue  # the restart moves the objects only
+                                    vrel = vec3(v[i]) - vec3(v[j])
+                                    vn = wp.dot(vrel, n)
+                                    Vn_stop = wp.min(scalar(0.0), Vn + gap)
+                                    vn_own = vn - Vn_stop
+                                    dvn = wp.max(scalar(0.0), -vn_own - gap)
+                                    # Coulomb, position form: the normal correction (the
+                                    # push-out, or the approach stopped over the substep)
+                                    # bounds the tangential one.
+                                    normal = wp.max(depth, h * (dvn - Vn_stop))
+                                    dt = h * (vrel - vn * n)
+                                    lt = wp.length(dt)
+                                    corr_t = vec3(scalar(0.0))
+                                    if lt > scalar(0.0):
+                                        corr_t = -dt * wp.min(scalar(1.0), friction * normal / lt)
+                                    corr = depth * n + corr_t
+                                    # The sliding is reduced in velocity as the positions
+                                    # are; the push-out itself writes none.
+                                    dvel = corr_t / h + dvn * n
                                     wp.atomic_add(dx, shard, i, wi * corr)
                                     wp.atomic_add(dx, shard, j, -wj * corr)
                                     wp.atomic_add(dv, shard, i, wi * dvel)
