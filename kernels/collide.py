@@ -165,8 +165,12 @@ def carry_impulses_kernel(compute):
 
 
 @functools.cache
-def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
+def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sleep: bool = False):
     """Returns a narrow-phase kernel; launch with dim = objects of a shard.
+
+    With ``sleep``, a sleeping object (``asleep``, ``kernels/sleep.py``) is
+    anchored: neither its vertices nor the object move, and two sleeping
+    objects are not tested against each other.
 
     Two passes find the same pairs: the ``counting`` one (once per substep)
     counts each vertex's and each object's pairs; the other (once per
@@ -360,8 +364,12 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
         # The pairs' impulses (per vertex of A; written only by A's thread):
         warm: int,
         impulses: Impulses,
+        asleep: wp.array(dtype=wp.int32),
     ):
         a = wp.tid() + object_offset
+        a_asleep = False
+        if wp.static(sleep):
+            a_asleep = asleep[a] != 0
         a0 = object_vertex_start[a]
         a1 = object_vertex_start[a + 1]
         # The pair counts of this substep's count pass (read, not written,
@@ -386,6 +394,11 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
             if wp.static(not counting):
                 nb = pair_count(object_count, b)
                 touched = nb > scalar(0.0)
+            b_asleep = False
+            if wp.static(sleep):
+                b_asleep = asleep[b] != 0
+                if a_asleep and b_asleep:
+                    touched = False
             if b != a and touched:
                 lo = vec3(object_lower[b]) - vec3(reach)
                 hi = vec3(object_upper[b]) + vec3(reach)
@@ -428,6 +441,11 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     if vertex_pinned[i] != wp.uint8(0):
                                         wi = scalar(0.0)
                                     if vertex_pinned[j] != wp.uint8(0):
+                                        wj = scalar(0.0)
+                                if wp.static(sleep):
+                                    if a_asleep:
+                                        wi = scalar(0.0)
+                                    if b_asleep:
                                         wj = scalar(0.0)
                                 wsum = wi + wj
                                 if wp.static(counting):
@@ -484,6 +502,13 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int):
                                     wb = object_inv_mass[b]
                                     Ia = object_inertia_inv[a]
                                     Ib = object_inertia_inv[b]
+                                    if wp.static(sleep):
+                                        if a_asleep:
+                                            wa = scalar(0.0)
+                                            Ia = mat33(scalar(0.0))
+                                        if b_asleep:
+                                            wb = scalar(0.0)
+                                            Ib = mat33(scalar(0.0))
                                     # Vertex i keeps one pair's impulses: its first partner's.
                                     kept = impulses.partner[i] == b or impulses.partner[i] == -1
                                     old_n = scalar(0.0)

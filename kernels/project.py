@@ -38,12 +38,14 @@ from .types import types_for
 
 
 @functools.cache
-def velocity_kernel(storage, compute, shards: int):
+def velocity_kernel(storage, compute, shards: int, sleep: bool = False):
     """Returns the kernel setting v = (x - x_old) / h + v_extra; launch with dim = objects of a shard.
 
     Only objects with contact pairs this substep (``object_count``, summed
     over the shards) are visited: the others' velocity is already that of
-    the last projection, which nothing has moved since.
+    the last projection, which nothing has moved since. With ``sleep``, nor
+    are sleeping objects (``asleep``): they stay still, and their x_old is
+    from their last awake substep.
     """
     st = types_for(storage)
     t = types_for(compute)
@@ -61,10 +63,14 @@ def velocity_kernel(storage, compute, shards: int):
         v: wp.array(dtype=st.vec3),
         x_old: wp.array(dtype=st.vec3),
         v_extra: wp.array(dtype=vec3),
+        asleep: wp.array(dtype=wp.int32),
     ):
         o = wp.tid() + object_offset
         if pair_count(object_count, o) == scalar(0.0):
             return
+        if wp.static(sleep):
+            if asleep[o] != 0:
+                return
         inv_h = scalar(1.0) / h
         for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
             v[i] = st.vec3((vec3(x[i]) - vec3(x_old[i])) * inv_h + v_extra[i])

@@ -74,6 +74,8 @@ class StepFeatures:
             vertex updates in float64 and round once on store. A resting
             float32 object otherwise drifts: its rounding is the same every
             substep, a steady push that nothing pulls back.
+        sleep: objects may sleep (``kernels/sleep.py``): a sleeping object's
+            substep is skipped.
         diagnostics: write per-group centroid, A_pq, rotation, goal map and
             per-vertex goals (for tests and tools; off in production).
         project: the kernel is a projection of a collision substep
@@ -95,6 +97,7 @@ class StepFeatures:
     polar_iterations: int = 4
     clusters: bool = False
     plasticity: bool = False
+    sleep: bool = False
     accumulate64: bool = True
     diagnostics: bool = False
     project: bool = False
@@ -467,6 +470,7 @@ def step_kernel(scalar, features: StepFeatures):
         group_rotation: wp.array(dtype=st.quat),
         group_plastic: wp.array(dtype=st.mat33),
         origin: wp.array(dtype=wp.vec3d),
+        asleep: wp.array(dtype=wp.int32),
         # Scratch:
         vertex_goal_sum: wp.array(dtype=vec3),
         # A collision substep's (``project``): the positions at its start, the velocity not from motion:
@@ -485,6 +489,9 @@ def step_kernel(scalar, features: StepFeatures):
         diag_goal: wp.array(dtype=st.vec3),
     ):
         o = wp.tid() + object_offset
+        if wp.static(f.sleep):
+            if asleep[o] != 0:
+                return  # nothing moves it; its bounds and frame stay those of its last substep
         start = object_vertex_start[o]
         end = object_vertex_start[o + 1]
         g0 = object_group_start[o]
@@ -693,7 +700,8 @@ def step_kernel(scalar, features: StepFeatures):
 
 
 # The on/off features of a step kernel variant.
-FEATURE_FLAGS = ("linear", "quadratic", "ground", "colliders", "collisions", "pins", "clusters", "plasticity")
+FEATURE_FLAGS = ("linear", "quadratic", "ground", "colliders", "collisions", "pins", "clusters", "plasticity",
+                 "sleep")  # fmt: skip
 
 
 def all_step_features(diagnostics: bool = False) -> list[StepFeatures]:
@@ -716,7 +724,7 @@ def pairwise_step_features() -> list[StepFeatures]:
 
     Every pair of feature flags is on together in at least one variant (the
     code of two features meets only in shared variables, never deeper), at
-    a tenth of the cost of compiling all 2^8 x 3 variants.
+    a tenth of the cost of compiling all 2^9 x 3 variants.
     """
     sets = [()] + [(a,) for a in FEATURE_FLAGS]
     sets += [(a, b) for k, a in enumerate(FEATURE_FLAGS) for b in FEATURE_FLAGS[k + 1 :]]

@@ -17,7 +17,7 @@ import warp as wp
 
 from .kernels.contact import COLLIDER_BOX, COLLIDER_MESH, COLLIDER_PLANE, COLLIDER_SPHERE, collider_struct
 from .kernels.types import MODEL_NAMES, MODEL_QUADRATIC, types_for
-from .model import Collider, Collisions, Ground, Model
+from .model import Collider, Collisions, Ground, Model, Sleep
 
 PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
 # Most signed distance grid nodes along a rest mesh's longest axis (Collisions.resolution).
@@ -454,6 +454,7 @@ class ModelBuilder:
         self.ground: Ground | None = None
         self._colliders: list[Collider] = []
         self.collisions: Collisions | None = None
+        self.sleep: Sleep | None = None
         self._objects: list[_Object] = []
         self._shapes: dict[tuple, _RestShape] = {}
         self._shape_vertices: dict[tuple, np.ndarray] = {}
@@ -499,6 +500,14 @@ class ModelBuilder:
         self.collisions = Collisions(
             float(thickness), float(restitution), float(friction), int(resolution), int(iterations)
         )
+
+    def set_sleep(self, distance: float = 0.005, time: float = 0.5) -> None:
+        """Lets still objects sleep (see :class:`Sleep`): within ``distance`` [m] for ``time`` [s]."""
+        if not (math.isfinite(distance) and distance > 0.0):
+            raise ValueError(f"sleep distance must be finite and > 0 [m], got {distance}")
+        if not (math.isfinite(time) and time > 0.0):
+            raise ValueError(f"sleep time must be finite and > 0 [s], got {time}")
+        self.sleep = Sleep(float(distance), float(time))
 
     def _add_collider(self, collider: Collider) -> int:
         if not (0.0 <= collider.restitution <= 1.0):
@@ -962,5 +971,6 @@ class ModelBuilder:
             collider_specs=list(self._colliders),
             collider_meshes=collider_meshes,
             collisions=self.collisions,
+            sleep=self.sleep,
             **grids,
         )

@@ -56,6 +56,27 @@ class Collisions:
 
 
 @dataclass
+class Sleep:
+    """Sleeping: objects that have stayed still stop being simulated until something wakes them.
+
+    An object none of whose vertices has moved more than ``distance`` in
+    the last ``time`` seconds is still; still, with no neighbour that is
+    not, it falls asleep: its velocity is zeroed, its substeps are skipped
+    (no shape match, no motion), and in contacts it is as anchored as a
+    pinned object. It wakes when a neighbour moves (``kernels/sleep.py``).
+    A displacement over a window, not a speed: a vertex that flickers in
+    place for a substep does not keep an object awake, a slow creep does.
+
+    Attributes:
+        distance: how far a still object's vertices may move within ``time`` [m].
+        time: how long an object must stay still before it sleeps [s].
+    """
+
+    distance: float = 0.005
+    time: float = 0.5
+
+
+@dataclass
 class Collider:
     """A static collider (host description; the kernel reads ``Model.colliders``).
 
@@ -186,6 +207,7 @@ class Model:
     grid_offset: wp.array | None = None
     grid_distance: wp.array | None = None
     grid_nearest: wp.array | None = None
+    sleep: Sleep | None = None
 
     @property
     def local_frames(self) -> bool:
@@ -222,6 +244,9 @@ class Model:
                 group_rotation=wp.array(self.initial_rotations, dtype=t.quat),
                 group_plastic=wp.array(np.ascontiguousarray(eye), dtype=t.mat33),
                 origin=wp.zeros(self.object_count, dtype=wp.vec3d),
+                asleep=wp.zeros(self.object_count if self.sleep else 1, dtype=wp.int32),
+                still_time=wp.zeros(self.object_count if self.sleep else 1, dtype=wp.float32),
+                still_from=wp.zeros(self.vertex_count if self.sleep else 1, dtype=t.vec3),
                 local_frames=self.local_frames,
                 vertex_start=self.host_object_vertex_start,
             )
@@ -244,6 +269,11 @@ class State:
             det 1), shape [G] (size 1 when no object is plastic), mat33.
         origin: world position [m] of each object's local frame, shape [O], float64 vec3
             (see :attr:`Model.local_frames`).
+        asleep: 1 for a sleeping object (see :class:`Sleep`), shape [O] (size 1 without sleep), int32.
+        still_time: how long each awake object has been still [s], shape [O] (size 1 without
+            sleep), float32.
+        still_from: the vertex positions (as ``x``) where each object's still time began,
+            shape [V] (size 1 without sleep), vec3.
         local_frames: whether ``x`` is relative to ``origin`` (else origins stay zero).
         vertex_start: host copy of the model's first vertex of each object, [O + 1].
     """
@@ -253,6 +283,9 @@ class State:
     group_rotation: wp.array
     group_plastic: wp.array
     origin: wp.array
+    asleep: wp.array
+    still_time: wp.array
+    still_from: wp.array
     local_frames: bool
     vertex_start: np.ndarray
 
@@ -262,6 +295,12 @@ class State:
         if self.local_frames:
             x += np.repeat(self.origin.numpy(), np.diff(self.vertex_start), axis=0)
         return x
+
+    def sleeping(self) -> np.ndarray:
+        """Which objects are asleep, bool, shape [O] (all False without sleep; waits for the device)."""
+        n = len(self.vertex_start) - 1
+        asleep = self.asleep.numpy()
+        return asleep.astype(bool) if len(asleep) == n else np.zeros(n, dtype=bool)
 
     def set_positions(self, x: np.ndarray) -> None:
         """Sets the world vertex positions [m], shape [V, 3]; origins move to each object's first vertex."""
@@ -279,3 +318,6 @@ class State:
         self.group_rotation.assign(other.group_rotation)
         self.group_plastic.assign(other.group_plastic)
         self.origin.assign(other.origin)
+        self.asleep.assign(other.asleep)
+        self.still_time.assign(other.still_time)
+        self.still_from.assign(other.still_from)

@@ -52,6 +52,7 @@ class RunSummary:
         build_seconds: building the model and the solver (kernel compile or cache load) [s].
         simulate_seconds: inside the solver's substeps [s].
         seconds: the whole run, from build to closed file [s].
+        asleep: objects asleep at the end (scenes with ``[sleep]``), else None.
     """
 
     scene: str
@@ -65,6 +66,7 @@ class RunSummary:
     build_seconds: float
     simulate_seconds: float
     seconds: float
+    asleep: int | None = None
 
     @property
     def vertex_steps(self) -> int:
@@ -81,8 +83,9 @@ class RunSummary:
         rate = self.vertex_steps_per_second
         rate_text = f", {rate / 1e6:.3g} M vertex-steps/s" if math.isfinite(rate) else ""
         where = f"-> {self.output}" if self.output is not None else "(not written)"
+        asleep = f", {self.asleep} asleep at the end" if self.asleep is not None else ""
         return (
-            f"{self.scene}: {self.objects} objects, {self.vertices} vertices, "
+            f"{self.scene}: {self.objects} objects{asleep}, {self.vertices} vertices, "
             f"{self.frames} frames x {self.substeps} substeps in {self.seconds:.2f} s "
             f"(simulation {self.simulate_seconds:.2f} s{rate_text}) {where}"
         )
@@ -257,6 +260,7 @@ def run_scene(
         build_seconds=build_seconds,
         simulate_seconds=simulate_seconds,
         seconds=time.perf_counter() - start,
+        asleep=int(state.sleeping().sum()) if model.sleep is not None else None,
     )
 
 

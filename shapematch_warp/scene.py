@@ -27,6 +27,10 @@ default)::
     resolution = 32           # signed distance grid nodes along a mesh's longest axis, 4..256
     iterations = 2            # projections per substep, 1..16 (kernels/project.py)
 
+    [sleep]                   # leave the table out: objects never sleep
+    distance = 0.005          # an object none of whose vertices moves more than this [m], > 0,
+    time = 0.5                # within this long [s], > 0, sleeps until a neighbour moves
+
     [[colliders]]             # static scenery, one table each; type is required
     type = "box"              # "plane" (point, normal), "sphere" (center, radius),
                               # "box" (center, extents, rotation) or "mesh" (mesh, position,
@@ -103,7 +107,7 @@ from .errors import SceneError
 from .kernels.polar import POLAR_METHODS
 from .kernels.types import MODEL_NAMES
 from .meshes import PRIMITIVES, MeshError, Param, TriMesh, load_mesh, make_primitive
-from .model import Collisions, Model
+from .model import Collisions, Model, Sleep
 
 __all__ = [
     "DEFAULT_STIFFNESS",
@@ -127,7 +131,8 @@ MAX_OBJECTS = 1_000_000
 
 _MISSING = object()
 
-_TOP_KEYS = ("simulation", "ground", "collisions", "colliders", "objects")
+_TOP_KEYS = ("simulation", "ground", "collisions", "sleep", "colliders", "objects")
+_SLEEP_KEYS = ("distance", "time")
 _COLLISIONS_KEYS = ("thickness", "restitution", "friction", "resolution", "iterations")
 _COLLIDER_KEYS = {
     "plane": ("point", "normal"),
@@ -260,6 +265,7 @@ class Scene:
         ground: the ``[ground]`` settings, or None for no ground.
         objects: every object, copies expanded, in file order.
         collisions: the ``[collisions]`` settings (objects collide), or None.
+        sleep: the ``[sleep]`` settings (still objects sleep), or None.
         colliders: the static colliders, in file order.
     """
 
@@ -270,6 +276,7 @@ class Scene:
     objects: list[ObjectSpec]
     collisions: Collisions | None = None
     colliders: list[ColliderSpec] = field(default_factory=list)
+    sleep: Sleep | None = None
 
     @property
     def vertex_count(self) -> int:
@@ -297,6 +304,8 @@ class Scene:
         if self.collisions is not None:
             c = self.collisions
             builder.set_collisions(c.thickness, c.restitution, c.friction, c.resolution, c.iterations)
+        if self.sleep is not None:
+            builder.set_sleep(self.sleep.distance, self.sleep.time)
         add = {
             "plane": builder.add_plane,
             "sphere": builder.add_sphere_collider,
@@ -614,6 +623,8 @@ class _Reader:
         ground = self.ground(ground_table) if ground_table is not None else None
         collisions_table = top.table("collisions", _COLLISIONS_KEYS)
         collisions = self.collisions(collisions_table) if collisions_table is not None else None
+        sleep_table = top.table("sleep", _SLEEP_KEYS)
+        sleep = self.sleep(sleep_table) if sleep_table is not None else None
         colliders = self.colliders(data.get("colliders", []))
 
         entries = data.get("objects", _MISSING)
@@ -630,7 +641,7 @@ class _Reader:
                 self.fail(f"objects[{index}]", f"the scene has more than {MAX_OBJECTS} objects")
         return Scene(
             file=self.file, path=path, simulation=simulation, ground=ground, objects=objects,
-            collisions=collisions, colliders=colliders,
+            collisions=collisions, colliders=colliders, sleep=sleep,
         )  # fmt: skip
 
     def collisions(self, t: _Table) -> Collisions:
@@ -641,6 +652,13 @@ class _Reader:
             friction=t.number("friction", d.friction, ge=0.0),
             resolution=t.integer("resolution", d.resolution, ge=4, le=MAX_SDF_RESOLUTION),
             iterations=t.integer("iterations", d.iterations, ge=1, le=MAX_CONTACT_PROJECTIONS),
+        )
+
+    def sleep(self, t: _Table) -> Sleep:
+        d = Sleep()
+        return Sleep(
+            distance=t.number("distance", d.distance, gt=0.0, unit="m"),
+            time=t.number("time", d.time, gt=0.0, unit="s"),
         )
 
     def colliders(self, entries: Any) -> list[ColliderSpec]:

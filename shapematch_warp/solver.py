@@ -27,6 +27,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.collide import (
+    REACH,
     apply_kernel,
     carry_impulses_kernel,
     collide_kernel,
@@ -36,6 +37,7 @@ from .kernels.collide import (
 from .kernels.polar import POLAR_METHODS
 from .kernels.project import velocity_kernel
 from .kernels.shape_match import StepFeatures, compute_scalar, step_kernel
+from .kernels.sleep import measure_kernel, update_kernel
 from .kernels.types import types_for
 from .model import Model, State
 
@@ -142,6 +144,7 @@ class Solver:
             pins=model.has_pins,
             clusters=model.has_clusters,
             plasticity=model.has_plasticity,
+            sleep=model.sleep is not None,
             accumulate64=bool(accumulate64) and model.scalar == wp.float32,
             polar=polar,
             polar_iterations=int(polar_iterations) if polar == "iterative" else 0,
@@ -199,6 +202,12 @@ class Solver:
         self.phase_seconds = {"step": 0.0, "contacts": 0.0}
         self._graphs: dict[tuple, list] = {}
         self._setup_contacts()
+        with wp.ScopedDevice(self.device):
+            # Objects marked this substep by a moving neighbour (kernels/sleep.py).
+            self._woken = wp.zeros(model.object_count if model.sleep else 1, dtype=wp.int32)
+        if model.sleep is not None:
+            self._measure = measure_kernel(scalar, self._compute, projecting)
+            self._update = update_kernel(scalar)
         # Compile (or load from the kernel cache) now, before any thread launches.
         for kernel in self.substep_kernels:
             wp.load_module(kernel.module, device=self.device)
@@ -254,30 +263,34 @@ class Solver:
             self._v_extra = wp.zeros(m.vertex_count, dtype=ct.vec3)
             self._contacts = m.collisions
         ground, colliders = m.ground is not None, len(m.collider_specs) > 0
-        self._final_velocity = velocity_kernel(m.scalar, self._compute, len(self.shards))
+        sleep = m.sleep is not None
+        self._final_velocity = velocity_kernel(m.scalar, self._compute, len(self.shards), sleep)
         self._motion = object_motion_kernel(m.scalar, self._compute, len(self.shards))
-        self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards))
-        self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards))
+        self._count = collide_kernel(m.scalar, self._compute, m.has_pins, True, len(self.shards), sleep)
+        self._collide = collide_kernel(m.scalar, self._compute, m.has_pins, False, len(self.shards), sleep)
         self._apply = apply_kernel(m.scalar, self._compute, len(self.shards), ground, colliders)
         self._carry = carry_impulses_kernel(self._compute)
 
     @property
     def substep_kernels(self) -> list:
         """Every kernel a substep launches (the step kernel first)."""
+        sleep = [self._measure, self._update] if self.model.sleep is not None else []
         if self._contacts is None:
-            return [self.kernel]
+            return [self.kernel, *sleep]
         stages = [self._final_velocity, self._count, self._collide, self._apply, self._motion, self._carry]
-        return [self.kernel, *stages]
+        return [self.kernel, *stages, *sleep]
 
     @staticmethod
     def _state_key(state: State) -> tuple:
         return (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
 
     def _recorded(self, state: State) -> list:
-        """[step launches of every shard, state, other collision stages or None], bound to ``state`` (cached).
+        """[step launches of every shard, state, collision stages or None, sleep stages], bound to ``state``.
 
-        The step launches are, for a collision substep, the first projection's
-        (with the prediction); the other stages are :meth:`_contact_launches`'.
+        Cached per state. The step launches are, for a collision substep, the
+        first projection's (with the prediction); the other stages are
+        :meth:`_contact_launches`'; the sleep stages :meth:`_sleep_launches`'
+        (empty without sleep).
         """
         key = self._state_key(state)
         entry = self._launches.get(key)
@@ -285,13 +298,50 @@ class Solver:
             projecting = self._contacts is not None
             steps = self._step_launches(state, predicting=1 if projecting else 0)
             contact = self._contact_launches(state) if projecting else None
+            if self.model.sleep is not None:
+                # A sleeping object keeps the bounds and frame of its last substep in
+                # this solver's buffers: a state new to the solver starts awake.
+                state.asleep.zero_()
+                state.still_time.zero_()
             # Keep the state alive with its launches, so that its ids are not reused.
-            self._launches[key] = entry = [steps, state, contact]
+            self._launches[key] = entry = [steps, state, contact, self._sleep_launches(state)]
         return entry
 
     def _shard_launches(self, state: State) -> list:
-        """Recorded step launches of every shard, bound to ``state``'s arrays (cached)."""
-        return self._recorded(state)[0]
+        """Each shard's launches of a substep without contacts, bound to ``state``'s arrays (cached).
+
+        Without contacts a shard's objects meet no other's, so its sleep
+        stages follow its step within the shard.
+        """
+        steps, _state, _contact, sleep = self._recorded(state)
+        return [[step, *(stage[k] for stage in sleep)] for k, step in enumerate(steps)]
+
+    def _sleep_launches(self, state: State) -> list:
+        """[measure, update] launches of every shard (``kernels/sleep.py``), or [] without sleep."""
+        sleep = self.model.sleep
+        if sleep is None:
+            return []
+        m, s = self.model, self._compute
+        c = self._contacts
+        reach = REACH * c.thickness if c is not None else 0.0
+        bvh = self._bvh.id if c is not None else 0
+        lower, upper = self._frame_out[:2]
+        measure = [
+            self._record(self._measure, count, [
+                m.object_vertex_start, first, s(self.dt), s(sleep.distance), wp.float32(sleep.time), s(reach),
+                bvh, lower, upper, state.x, state.v, state.asleep, state.still_time, state.still_from,
+                self._woken,
+            ])
+            for first, count in self.shards
+        ]  # fmt: skip
+        update = [
+            self._record(self._update, count, [
+                m.object_vertex_start, first, wp.float32(sleep.time), state.v, state.asleep,
+                state.still_time, self._woken,
+            ])
+            for first, count in self.shards
+        ]  # fmt: skip
+        return [measure, update]
 
     def _step_launches(self, state: State, predicting: int) -> list:
         """Recorded step-kernel launches of every shard (``predicting``: with the collision prediction)."""
@@ -310,7 +360,7 @@ class Solver:
                 m.colliders,
                 start, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed), s(plastic_h),
                 predicting,
-                state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
+                state.x, state.v, state.group_rotation, state.group_plastic, state.origin, state.asleep,
                 self.vertex_goal_sum, self._x_old, self._v_extra, *self._frame_out,
                 d.centroid, d.apq, d.rotation, d.transform, d.goal,
             ]  # fmt: skip
@@ -335,7 +385,7 @@ class Solver:
         out = {"project": self._step_launches(state, predicting=0), "final": [], "iterations": []}
         for start, count in self.shards:
             inputs = [m.object_vertex_start, start, s(self.dt), self._object_n, state.x, state.v,
-                      self._x_old, self._v_extra]  # fmt: skip
+                      self._x_old, self._v_extra, state.asleep]  # fmt: skip
             out["final"].append(launch(self._final_velocity, count, inputs))
         out["carry"] = [
             launch(self._carry, count, [m.object_vertex_start, first, self._impulses])
@@ -361,7 +411,7 @@ class Solver:
                         state.x, state.v, state.origin, lower, upper, center, frame, self._object_velocity,
                         self._object_omega, self._object_com, self._object_inertia_inv,
                         k, self._contact_dx, self._contact_dv, self._contact_n, self._object_dv,
-                        self._object_dw, self._object_n, int(restart), self._impulses,
+                        self._object_dw, self._object_n, int(restart), self._impulses, state.asleep,
                     ]  # fmt: skip
                     if p == 0:
                         count_pass.append(launch(self._count, count, inputs))
@@ -392,7 +442,7 @@ class Solver:
         return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True)
 
     def _substep_with_contacts(self, state: State) -> None:
-        steps, _state, stages = self._recorded(state)
+        steps, _state, stages, sleep = self._recorded(state)
         run = self._run_shards
         go = self._go
         contacts = 0.0
@@ -410,12 +460,19 @@ class Solver:
                 run(go, apply)
             contacts += time.perf_counter() - t1
         run(go, stages["final"])
+        for stage in sleep:
+            run(go, stage)
         self.phase_seconds["step"] += (time.perf_counter() - t0) - contacts
         self.phase_seconds["contacts"] += contacts
 
     @staticmethod
     def _go(launch) -> None:
         launch.launch()
+
+    @staticmethod
+    def _go_all(launches) -> None:
+        for launch in launches:
+            launch.launch()
 
     def _run_shards(self, fn, items) -> None:
         if self._pool is None:
@@ -431,7 +488,7 @@ class Solver:
         if self._contacts is not None:
             self._substep_with_contacts(state)
             return
-        self._run_shards(lambda launch: launch.launch(), self._shard_launches(state))
+        self._run_shards(self._go_all, self._shard_launches(state))
 
     def advance(self, state: State, substeps: int) -> None:
         """Advances ``state`` by ``substeps`` substeps, in place.
@@ -450,12 +507,11 @@ class Solver:
         key = (*self._state_key(state), substeps)
         graphs = self._graphs.get(key)
         if graphs is None:
-            launches = self._shard_launches(state)
             graphs = []
-            for launch in launches:
+            for launches in self._shard_launches(state):
                 with wp.ScopedCapture(device=self.device) as capture:
                     for _ in range(substeps):
-                        launch.launch()
+                        self._go_all(launches)
                 graphs.append(capture.graph)
             self._graphs[key] = graphs
         self._run_shards(wp.capture_launch, graphs)

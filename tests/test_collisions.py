@@ -102,13 +102,13 @@ def _known(substeps: int, reason: str):
 
 
 def _settle_and_measure(model, substeps: int, threads: int | None = None):
-    """Positions after 2 s and 3 s, velocities at 3 s, at ``substeps`` per 60 Hz frame."""
+    """Positions after 2 s and 3 s, velocities at 3 s and the state, at ``substeps`` per 60 Hz frame."""
     state = model.state()
     solver = Solver(model, 1.0 / (60 * substeps), threads=threads)
     solver.advance(state, 120 * substeps)  # 2 s to settle
     x1 = state.positions()
     solver.advance(state, 60 * substeps)  # 1 s more
-    return x1, state.positions(), state.v.numpy().astype(np.float64)
+    return x1, state.positions(), state.v.numpy().astype(np.float64), state
 
 
 @pytest.mark.parametrize("substeps", [2, 16])
@@ -121,7 +121,7 @@ def test_stack_of_boxes_comes_to_rest(substeps):
         b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=3.0),
                      position=(0.0, 0.0, 0.2 + k * (0.4 + 2 * THICKNESS)))  # fmt: skip
     model = b.finalize("cpu")
-    x1, x2, v = _settle_and_measure(model, substeps)
+    x1, x2, v, _ = _settle_and_measure(model, substeps)
     slices = _slices(model)
     # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
     assert np.abs(x2 - x1).max() < 5e-3, np.abs(x2 - x1).max()
@@ -147,10 +147,27 @@ def test_stack_of_boxes_comes_to_rest(substeps):
 def test_pile_of_spheres_comes_to_rest(substeps):
     # 16 soft spheres in two and a half layers, dropped into a 1 m x 1 m box
     # of four static walls on the ground.
+    model, ball = _sphere_pile()
+    _check_pile_at_rest(model, ball, substeps)
+
+
+@pytest.mark.parametrize("substeps", [2, 16])
+def test_pile_of_spheres_sleeps_at_rest(substeps):
+    # The same pile with [sleep] (kernels/sleep.py): every sphere that stays within
+    # 10 mm for half a second sleeps, and the pile rests at 2 substeps as well.
+    model, ball = _sphere_pile(sleep=True)
+    state = _check_pile_at_rest(model, ball, substeps)
+    assert state.sleeping().all(), state.sleeping()
+
+
+def _sphere_pile(sleep: bool = False):
+    """16 soft spheres in two and a half layers over a 1 m x 1 m box of four static walls on the ground."""
     ball = make_primitive("icosphere", subdivisions=1, radius=0.15)
     b = ModelBuilder()
     b.set_ground(0.0, 0.0, 0.6)
     b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
+    if sleep:
+        b.set_sleep(distance=0.01, time=0.5)
     for axis in (0, 1):
         for sign in (-1.0, 1.0):
             center, half = [0.0, 0.0, 0.5], [0.5, 0.5, 0.5]
@@ -166,8 +183,12 @@ def test_pile_of_spheres_comes_to_rest(substeps):
     soft = Material(model="quadratic", stiffness=3e4, beta=0.3, damping=3.0)
     for p in positions[:16]:
         b.add_object(ball.vertices, ball.faces, soft, position=p)
-    model = b.finalize("cpu")
-    x1, x2, v = _settle_and_measure(model, substeps, threads=1)
+    return b.finalize("cpu"), ball
+
+
+def _check_pile_at_rest(model, ball, substeps: int):
+    """Settles the pile; checks it apart, inside its box and at rest; returns the state at 3 s."""
+    x1, x2, v, state = _settle_and_measure(model, substeps, threads=1)
     slices = _slices(model)
     # Apart, on the ground and inside the box.
     for a, b_ in itertools.permutations(range(len(slices)), 2):
@@ -177,6 +198,7 @@ def test_pile_of_spheres_comes_to_rest(substeps):
     # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
     assert np.abs(x2 - x1).max() < 5e-3, np.abs(x2 - x1).max()
     assert np.abs(v).max() < 0.05, np.abs(v).max()
+    return state
 
 
 def test_projections_do_not_stiffen_the_material():

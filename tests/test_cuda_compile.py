@@ -2,9 +2,9 @@
 
 Every kernel in both precisions, for sm_75 (Turing) and sm_90 (Hopper): the
 step kernel with no feature, each feature alone, every pair of features and
-all of them, for each polar method (all 2^8 x 3 combinations would take
-about 45 minutes here), the projection variant of a collision substep, and
-the contact, velocity and streaming kernels. The cubins go to a folder under Warp's kernel
+all of them, for each polar method (all 2^9 x 3 combinations would take
+about 90 minutes here), the projection variant of a collision substep, and
+the contact, velocity, sleep and streaming kernels. The cubins go to a folder under Warp's kernel
 cache, so a second run only checks that they are there. The variants are
 compiled in one worker process per CPU core.
 """
@@ -24,6 +24,7 @@ from shapematch_warp.kernels.shape_match import (
     pairwise_step_features,
     step_kernel,
 )
+from shapematch_warp.kernels.sleep import measure_kernel, update_kernel
 from shapematch_warp.kernels.stream import stream_kernel
 
 ARCHS = [75, 90]
@@ -44,13 +45,17 @@ def _compile_chunk(jobs) -> list[str]:
         if kind == "stream":
             kernel = stream_kernel(scalar)
         elif kind == "collide":
-            kernel = collide_kernel(scalar, wp.float64, bool(index), bool(index), 2)
+            kernel = collide_kernel(scalar, wp.float64, bool(index), bool(index), 2, bool(index))
         elif kind == "apply":
             kernel = apply_kernel(scalar, wp.float64, 2, bool(index), bool(index))
         elif kind == "motion":
             kernel = object_motion_kernel(scalar, wp.float64, 2)
         elif kind == "velocity":
-            kernel = velocity_kernel(scalar, wp.float64, 2)
+            kernel = velocity_kernel(scalar, wp.float64, 2, bool(index))
+        elif kind == "measure":
+            kernel = measure_kernel(scalar, wp.float64, bool(index))
+        elif kind == "update":
+            kernel = update_kernel(scalar)
         elif kind == "projection":
             # A collision substep's projection, with every feature.
             kernel = step_kernel(scalar, dataclasses.replace(variants[-1], project=True))
@@ -71,8 +76,9 @@ def test_every_kernel_variant_compiles_for_cuda():
         for b in FEATURE_FLAGS:
             assert any(getattr(f, a) and getattr(f, b) for f in variants), (a, b)
     jobs = [("step", p, i) for p in PRECISIONS for i in range(len(variants))]
-    jobs += [(kind, p, on) for kind in ("stream", "collide", "apply") for p in PRECISIONS for on in (0, 1)]
-    jobs += [(kind, p, 0) for kind in ("motion", "velocity", "projection") for p in PRECISIONS]
+    two = ("stream", "collide", "apply", "velocity", "measure")
+    jobs += [(kind, p, on) for kind in two for p in PRECISIONS for on in (0, 1)]
+    jobs += [(kind, p, 0) for kind in ("motion", "projection", "update") for p in PRECISIONS]
     workers = max(1, min(os.cpu_count() or 1, 4))
     chunks = [jobs[k::workers] for k in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:

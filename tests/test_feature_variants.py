@@ -37,6 +37,7 @@ FEATURE_CODE = {
     "plasticity": [r"quad_lift_\d+\(", r"wp::address\(var_group_plastic\b"],
     "quadratic": [r"squares_\d+\(", r"cross_terms_\d+\("],
     "diagnostics": [r"wp::array_store\(var_diag_\w+"],
+    "sleep": [r"wp::address\(var_asleep\b"],
 }
 
 
@@ -80,7 +81,7 @@ def bare_source():
     solver = _solver(b)
     f = solver.features
     assert not (f.ground or f.pins or f.clusters or f.plasticity or f.quadratic or f.diagnostics)
-    assert not (f.colliders or f.collisions)
+    assert not (f.colliders or f.collisions or f.sleep)
     yield substep_source(solver)
     solver.close()
 
@@ -91,6 +92,7 @@ def full_source():
     b.set_ground()
     b.add_plane((0.0, 0.0, -1.0), (0.0, 0.3, 1.0))
     b.set_collisions()
+    b.set_sleep()
     top = np.flatnonzero(BOX.vertices[:, 2] > 0.149)
     b.add_object(
         BOX.vertices,
@@ -103,14 +105,14 @@ def full_source():
     solver = _solver(b, diagnostics=True)
     f = solver.features
     assert f.ground and f.pins and f.clusters and f.plasticity and f.quadratic and f.diagnostics
-    assert f.colliders and f.collisions
+    assert f.colliders and f.collisions and f.sleep
     yield substep_source(solver)
     solver.close()
 
 
 def test_feature_free_kernel_has_no_feature_code(bare_source):
     """No ground or collider response, contact outputs, pins, cluster loop, plastic update,
-    quadratic terms or diagnostics."""
+    quadratic terms, diagnostics or sleep."""
     found = {f: p for f, p in present(bare_source).items() if p}
     assert not found, f"feature code in the feature-free kernel: {found}"
 
@@ -125,7 +127,9 @@ def test_full_feature_kernel_has_all_feature_code(full_source):
     assert not missing, f"feature code not found in the full-feature kernel: {missing}"
 
 
-@pytest.mark.parametrize("feature", ["ground", "colliders", "collisions", "pins", "clusters", "plasticity"])
+@pytest.mark.parametrize(
+    "feature", ["ground", "colliders", "collisions", "pins", "clusters", "plasticity", "sleep"]
+)
 def test_one_feature_brings_only_its_code(feature):
     """A scene with one feature gets that feature's code and no other's."""
     b = ModelBuilder()
@@ -135,6 +139,8 @@ def test_one_feature_brings_only_its_code(feature):
         b.add_sphere_collider((0.0, 0.0, -2.0), 1.0)
     if feature == "collisions":
         b.set_collisions()
+    if feature == "sleep":
+        b.set_sleep()
     kwargs = {
         "pins": {"pinned": [0]},
         "clusters": {"clusters": Clusters(count=(2, 1, 1))},

@@ -69,6 +69,10 @@ def test_full_scene_parses_every_key():
         resolution = 20
         iterations = 3
 
+        [sleep]
+        distance = 0.002
+        time = 0.75
+
         [[objects]]
         name = "ball"
         mesh = { primitive = "icosphere", subdivisions = 1, radius = 0.25 }
@@ -93,6 +97,8 @@ def test_full_scene_parses_every_key():
     c = scene.collisions
     assert (c.thickness, c.restitution, c.friction, c.resolution, c.iterations) == (0.02, 0.1, 0.9, 20, 3)
     assert scene.build(device="cpu").collisions == c
+    assert (scene.sleep.distance, scene.sleep.time) == (0.002, 0.75)
+    assert scene.build(device="cpu").sleep == scene.sleep
     (obj,) = scene.objects
     assert obj.name == "ball" and obj.mesh.n_vertices == 42
     assert obj.position == (1.0, 2.0, 3.0) and obj.scale == (1.0, 2.0, 3.0)
@@ -541,6 +547,10 @@ BAD = [
         "<= 256",
     ),
     ("collisions-thickness", "[collisions]\nthickness = -0.1\n" + BOX, "collisions.thickness", "got -0.1"),
+    ("sleep-key", "[sleep]\nspeed = 0.1\n" + BOX, "sleep.speed", "unknown key"),
+    ("sleep-distance-0", "[sleep]\ndistance = 0\n" + BOX, "sleep.distance", "must be > 0 [m]"),
+    ("sleep-time-negative", "[sleep]\ntime = -1\n" + BOX, "sleep.time", "got -1"),
+    ("sleep-time-string", '[sleep]\ntime = "long"\n' + BOX, "sleep.time", "must be a number"),
 ]
 
 

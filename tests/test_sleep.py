@@ -1,0 +1,79 @@
+"""Sleeping ([sleep], kernels/sleep.py): still objects stop, moving ones wake them."""
+
+import numpy as np
+import pytest
+from penetration import penetration_depths
+
+from shapematch_warp import Material, ModelBuilder, Solver
+from shapematch_warp.meshes import make_primitive
+
+BOX = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
+BALL = make_primitive("icosphere", subdivisions=2, radius=0.12)
+SOFT = Material(model="quadratic", stiffness=3e4, beta=0.3, damping=2.0)
+THICKNESS = 0.01
+FPS, SUBSTEPS = 60, 4
+
+
+def _frames(model, seconds: float, threads: int = 1):
+    """Per frame: (world positions, velocities, which objects sleep), over ``seconds``."""
+    state = model.state()
+    solver = Solver(model, 1.0 / (FPS * SUBSTEPS), threads=threads)
+    out = []
+    for _ in range(round(seconds * FPS)):
+        solver.advance(state, SUBSTEPS)
+        out.append((state.positions(), state.v.numpy().astype(np.float64), state.sleeping()))
+    solver.close()
+    return out
+
+
+def test_a_bouncing_ball_sleeps_only_once_it_is_still():
+    # Without object-object contacts: a ball dropped from 1 m bounces (restitution
+    # 0.5), so its velocity passes through zero at the top of every bounce. It
+    # must not fall asleep there, only once it rests; asleep, nothing moves.
+    b = ModelBuilder()
+    b.set_ground(0.0, restitution=0.5, friction=0.5)
+    b.set_sleep(distance=0.005, time=0.3)
+    b.add_object(BALL.vertices, BALL.faces, SOFT, position=(0.0, 0.0, 1.0))
+    frames = _frames(b.finalize("cpu"), 4.0)
+    lowest = np.array([x[:, 2].min() for x, _, _ in frames])
+    asleep = np.array([s[0] for _, _, s in frames])
+    assert (lowest > 0.05).sum() > 30  # it did bounce
+    assert not asleep[lowest > 0.005].any(), lowest[asleep].max()
+    first = int(np.argmax(asleep))
+    assert asleep[-1] and asleep[first:].all()
+    # Asleep: the positions do not change by a bit, and the velocities are zero.
+    x_first = frames[first][0]
+    assert all(np.array_equal(x, x_first) for x, _, _ in frames[first:])
+    assert all(not v.any() for _, v, _ in frames[first:])
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_sleeping_box_wakes_when_a_ball_lands_on_it(threads):
+    # A box rests on the ground and falls asleep; a ball dropped from 2.5 m onto
+    # its edge must wake it (it is pushed and tips), and never sinks into it,
+    # asleep or awake. With two threads the box and the ball are on different
+    # CPU shards, so the ball's mark crosses shards.
+    b = ModelBuilder()
+    b.set_ground(0.0, restitution=0.0, friction=0.8)
+    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.5)
+    b.set_sleep(distance=0.005, time=0.25)
+    b.add_object(BOX.vertices, BOX.faces, SOFT, position=(0.0, 0.0, 0.2 + THICKNESS))
+    b.add_object(BALL.vertices, BALL.faces, SOFT, position=(0.15, 0.0, 2.5), mass=3.0)
+    model = b.finalize("cpu")
+    s = model.host_object_vertex_start
+    box, ball = slice(s[0], s[1]), slice(s[1], s[2])
+    frames = _frames(model, 2.5, threads)
+    asleep = np.array([a for _, _, a in frames])
+    # The ball reaches the box after about 0.6 s (2.5 m - 0.56 m of free fall).
+    gap = np.array([x[ball, 2].min() - x[box, 2].max() for x, _, _ in frames])
+    landed = int(np.argmax(gap < 2 * THICKNESS))
+    assert landed > 30
+    assert asleep[landed - 1, 0], "the box slept before the ball came"
+    assert not asleep[landed:landed + 10, 0].all(), "the ball's landing did not wake the box"  # fmt: skip
+    # Woken, the box was pushed: it tipped or slid by more than the sleep distance.
+    before = frames[landed - 1][0][box]
+    assert max(np.abs(x[box] - before).max() for x, _, _ in frames[landed:]) > 0.01
+    # Never through each other (the box's faces are the same at every frame).
+    for x, _, _ in frames:
+        assert penetration_depths(x[ball], x[box], BOX.faces).max() <= THICKNESS
+        assert penetration_depths(x[box], x[ball], BALL.faces).max() <= THICKNESS
