@@ -501,7 +501,7 @@ class ModelBuilder:
             float(thickness), float(restitution), float(friction), int(resolution), int(iterations)
         )
 
-    def set_sleep(self, distance: float = 0.005, time: float = 0.5) -> None:
+    def set_sleep(self, distance: float = 0.01, time: float = 0.5) -> None:
         """Lets still objects sleep (see :class:`Sleep`): within ``distance`` [m] for ``time`` [s]."""
         if not (math.isfinite(distance) and distance > 0.0):
             raise ValueError(f"sleep distance must be finite and > 0 [m], got {distance}")

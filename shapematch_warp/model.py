@@ -72,7 +72,7 @@ class Sleep:
         time: how long an object must stay still before it sleeps [s].
     """
 
-    distance: float = 0.005
+    distance: float = 0.01
     time: float = 0.5
 
 

@@ -28,7 +28,7 @@ default)::
     iterations = 2            # projections per substep, 1..16 (kernels/project.py)
 
     [sleep]                   # leave the table out: objects never sleep
-    distance = 0.005          # an object none of whose vertices moves more than this [m], > 0,
+    distance = 0.01           # an object none of whose vertices moves more than this [m], > 0,
     time = 0.5                # within this long [s], > 0, sleeps until a neighbour moves
 
     [[colliders]]             # static scenery, one table each; type is required

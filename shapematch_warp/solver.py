@@ -10,7 +10,9 @@ graph), so a frame costs one replay per shard, not one Python launch per
 substep. With contacts (``kernels/project.py``), the shards meet after each
 stage of a substep: per projection the step kernel (the first one also
 predicting), the broad phase (refitted on the host) and the contact
-relaxation; last, the velocity of what the contacts moved.
+relaxation; last, the velocity of what the contacts moved. With
+``[sleep]``, every substep ends with the two sleep stages
+(``kernels/sleep.py``; without contacts, within each shard's graph).
 """
 
 from __future__ import annotations
