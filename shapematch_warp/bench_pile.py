@@ -10,7 +10,11 @@ with the touching pairs, not with their square), and the share of the
 substep spent in object-object contact (broad phase, the narrow-phase
 passes, applying). ``--iterations 1,2`` also times each size at each count
 of projections per substep (``[collisions] iterations``), in the same
-process. Machines here are noisy: compare within one run.
+process. ``--sleep`` also times each pile with ``[sleep]`` (default
+settings; ``kernels/sleep.py``) after the same settling, with the share of
+objects asleep when the timing starts: with the default 30 frames of
+settling none is, and the row is what sleeping costs; with a longer
+``--settle``, what it saves. Machines here are noisy: compare within one run.
 """
 
 from __future__ import annotations
@@ -28,10 +32,11 @@ from .meshes import make_primitive
 from .solver import Solver
 
 
-def build_pile(count: int, device=None, seed: int = 0, iterations: int = 2):
+def build_pile(count: int, device=None, seed: int = 0, iterations: int = 2, sleep: bool = False):
     """``count`` objects above an open box of static colliders, colliding with each other.
 
-    ``iterations``: projections per substep (``Collisions.iterations``).
+    ``iterations``: projections per substep (``Collisions.iterations``);
+    ``sleep``: still objects sleep (``ModelBuilder.set_sleep`` defaults).
     """
     shapes = [
         make_primitive("icosphere", subdivisions=1, radius=0.2),
@@ -43,6 +48,8 @@ def build_pile(count: int, device=None, seed: int = 0, iterations: int = 2):
     b = ModelBuilder()
     b.set_ground(0.0, 0.2, 0.6)
     b.set_collisions(thickness=0.01, restitution=0.2, friction=0.5, resolution=24, iterations=iterations)
+    if sleep:
+        b.set_sleep()
     for cx, cy, ex, ey in [
         (half, 0, 0.1, half),
         (-half, 0, 0.1, half),
@@ -61,13 +68,16 @@ def build_pile(count: int, device=None, seed: int = 0, iterations: int = 2):
     return b.finalize(device=device)
 
 
-def measure(count: int, substeps: int, settle: int, frames: int, iterations: int = 2) -> dict:
+def measure(
+    count: int, substeps: int, settle: int, frames: int, iterations: int = 2, sleep: bool = False
+) -> dict:
     """Settles a pile of ``count`` objects, then times ``frames`` frames."""
-    model = build_pile(count, iterations=iterations)
+    model = build_pile(count, iterations=iterations, sleep=sleep)
     solver = Solver(model, 1.0 / (60 * substeps))
     state = model.state()
     for _ in range(settle):
         solver.advance(state, substeps)
+    asleep = float(state.sleeping().mean())
     solver.phase_seconds = {"step": 0.0, "contacts": 0.0}
     t0 = time.perf_counter()
     for _ in range(frames):
@@ -78,6 +88,8 @@ def measure(count: int, substeps: int, settle: int, frames: int, iterations: int
     return {
         "objects": count,
         "iterations": iterations,
+        "sleep": sleep,
+        "asleep": asleep,
         "vertices": model.vertex_count,
         "us_per_object_step": 1e6 * wall / steps / count,
         "vertex_steps_per_s": model.vertex_count * steps / wall,
@@ -93,27 +105,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--settle", type=int, default=30, help="frames before timing (the pile forms)")
     p.add_argument("--frames", type=int, default=5, help="frames timed")
     p.add_argument("--iterations", default="2", help="projections per substep, comma separated")
+    p.add_argument("--sleep", action="store_true", help="also time each pile with [sleep]")
     args = p.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     counts = [int(n) for n in args.iterations.split(",")]
+    sleeps = [False, True] if args.sleep else [False]
     rows = [
-        measure(int(n), args.substeps, args.settle, args.frames, k)
+        measure(int(n), args.substeps, args.settle, args.frames, k, sleep)
         for n in args.sizes.split(",")
         for k in counts
+        for sleep in sleeps
     ]
-    # Ratios against the smallest size at the same iterations, and against the
-    # first iteration count at the same size.
-    by_size = {(r["objects"], r["iterations"]): r["us_per_object_step"] for r in rows}
+    # Ratios against the smallest size at the same iterations, against the first
+    # iteration count at the same size, and (sleep rows) against no sleep.
+    key = {(r["objects"], r["iterations"], r["sleep"]): r["us_per_object_step"] for r in rows}
     smallest = rows[0]["objects"]
-    header = "| objects | iterations | vertices | cost per object-step [µs] | vs smallest |"
-    print(header + f" vs {counts[0]} iterations | M vertex-steps/s | share in contacts |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    header = "| objects | iterations | sleep | vertices | cost per object-step [µs] | vs smallest |"
+    header += f" vs {counts[0]} iterations | vs no sleep | asleep | M vertex-steps/s | share in contacts |"
+    print(header)
+    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         cost = r["us_per_object_step"]
+        n, k, sleep = r["objects"], r["iterations"], r["sleep"]
         print(
-            f"| {r['objects']} | {r['iterations']} | {r['vertices']} | {cost:.2f} | "
-            f"{cost / by_size[(smallest, r['iterations'])]:.2f} | "
-            f"{cost / by_size[(r['objects'], counts[0])]:.2f} | {r['vertex_steps_per_s'] / 1e6:.1f} "
+            f"| {n} | {k} | {'on' if sleep else 'off'} | {r['vertices']} | {cost:.2f} | "
+            f"{cost / key[(smallest, k, sleep)]:.2f} | {cost / key[(n, counts[0], sleep)]:.2f} | "
+            f"{cost / key[(n, k, False)]:.2f} | {r['asleep']:.0%} | {r['vertex_steps_per_s'] / 1e6:.1f} "
             f"| {r['contact_share']:.0%} |"
         )
     return 0

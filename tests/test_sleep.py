@@ -77,3 +77,14 @@ def test_a_sleeping_box_wakes_when_a_ball_lands_on_it(threads):
     for x, _, _ in frames:
         assert penetration_depths(x[ball], x[box], BOX.faces).max() <= THICKNESS
         assert penetration_depths(x[box], x[ball], BALL.faces).max() <= THICKNESS
+
+
+def test_pile_benchmark_times_sleep_against_no_sleep(capsys):
+    # `shapematch bench --pile --sleep` at a tiny size: one row each, the sleep row
+    # with its ratio to the row without.
+    from shapematch_warp.bench_pile import main
+
+    assert main(["--sizes", "12", "--settle", "2", "--frames", "1", "--sleep"]) == 0
+    rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
+    assert [(r[0].strip(), r[2].strip()) for r in rows] == [("12", "off"), ("12", "on")]
+    assert rows[0][7].strip() == "1.00" and float(rows[1][7]) > 0
