@@ -59,11 +59,12 @@ class Collisions:
 class Sleep:
     """Sleeping: objects that have stayed still stop being simulated until something wakes them.
 
-    An object none of whose vertices has moved more than ``distance`` in
-    the last ``time`` seconds is still; still, with no neighbour that is
-    not, it falls asleep: its velocity is zeroed, its substeps are skipped
-    (no shape match, no motion), and in contacts it is as anchored as a
-    pinned object. It wakes when a neighbour moves (``kernels/sleep.py``).
+    An object none of whose vertices has moved farther than ``distance``
+    for ``time`` seconds falls asleep (unless a moving neighbour is within
+    reach): its velocity is zeroed, its substeps are skipped (no shape
+    match, no motion), and in contacts it is as anchored as a pinned
+    object. It wakes when a neighbour that moves farther than ``distance``
+    comes within reach (``kernels/sleep.py``).
     A displacement over a window, not a speed: a vertex that flickers in
     place for a substep does not keep an object awake, a slow creep does.
 
@@ -149,7 +150,8 @@ class Model:
 
     Host data:
         object_names, object_faces (int32 [F, 3] per object, shared between
-        copies of one mesh), ground (or None), gravity [m/s²], precision.
+        copies of one mesh), ground (or None), gravity [m/s²], precision,
+        sleep (a :class:`Sleep`, or None: objects never sleep).
     """
 
     device: wp.context.Device

@@ -88,3 +88,26 @@ def test_pile_benchmark_times_sleep_against_no_sleep(capsys):
     rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
     assert [(r[0].strip(), r[2].strip()) for r in rows] == [("12", "off"), ("12", "on")]
     assert rows[0][7].strip() == "1.00" and float(rows[1][7]) > 0
+
+
+def test_run_summary_counts_the_sleeping_objects(tmp_path):
+    # A scene with [sleep]: a box that starts at rest on the ground is asleep
+    # after a second, and the run's summary line says so; without [sleep], no count.
+    from shapematch_warp.run import run_scene
+    from shapematch_warp.scene import parse_scene
+
+    text = """
+        [simulation]
+        substeps = 2
+        frames = 60
+        [ground]
+        [OPTIONAL]
+        [[objects]]
+        mesh = { primitive = "box", extents = [0.4, 0.4, 0.4] }
+        position = [0, 0, 0.2]
+        model = "rigid"
+    """
+    asleep = run_scene(parse_scene(text.replace("[OPTIONAL]", "[sleep]")), write=False)
+    assert asleep.asleep == 1 and "1 objects, 1 asleep at the end" in asleep.line()
+    awake = run_scene(parse_scene(text.replace("[OPTIONAL]", "")), write=False)
+    assert awake.asleep is None and "asleep" not in awake.line()
