@@ -75,10 +75,11 @@ def measure_kernel(storage, compute, collisions: bool):
         start = object_vertex_start[o]
         end = object_vertex_start[o + 1]
         moved = scalar(0.0)
-        fastest = scalar(0.0)
+        fastest = scalar(0.0)  # squared; only the wake marks of a contact scene need it
         for i in range(start, end):
             moved = wp.max(moved, wp.length_sq(vec3(x[i]) - vec3(still_from[i])))
-            fastest = wp.max(fastest, wp.length_sq(vec3(v[i])))
+            if wp.static(collisions):
+                fastest = wp.max(fastest, wp.length_sq(vec3(v[i])))
         moving = moved > sleep_distance * sleep_distance
         if moving:
             # Its still time starts again from here.
