@@ -8,7 +8,7 @@ import pytest
 import warp as wp
 from penetration import penetration_depths
 
-from shapematch_warp import Material, ModelBuilder, Solver
+from shapematch_warp import Material, ModelBuilder, Solver, rest
 from shapematch_warp.meshes import make_primitive
 from shapematch_warp.scene import parse_scene
 
@@ -101,31 +101,15 @@ def _known(substeps: int, reason: str):
     )
 
 
-def _settle_and_measure(model, substeps: int, threads: int | None = None):
-    """Positions after 2 s and 3 s, velocities at 3 s and the state, at ``substeps`` per 60 Hz frame."""
-    state = model.state()
-    solver = Solver(model, 1.0 / (60 * substeps), threads=threads)
-    solver.advance(state, 120 * substeps)  # 2 s to settle
-    x1 = state.positions()
-    solver.advance(state, 60 * substeps)  # 1 s more
-    return x1, state.positions(), state.v.numpy().astype(np.float64), state
-
-
 @pytest.mark.parametrize("substeps", [2, 16])
 def test_stack_of_boxes_comes_to_rest(substeps):
     box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
-    b = ModelBuilder()
-    b.set_ground(0.0, 0.0, 0.8)
-    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.8)
-    for k in range(5):
-        b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=3.0),
-                     position=(0.0, 0.0, 0.2 + k * (0.4 + 2 * THICKNESS)))  # fmt: skip
-    model = b.finalize("cpu")
-    x1, x2, v, _ = _settle_and_measure(model, substeps)
+    model = rest.box_stack()
+    x1, x2, v, _ = rest.settle_and_watch(model, substeps)
     slices = _slices(model)
     # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
-    assert np.abs(x2 - x1).max() < 5e-3, np.abs(x2 - x1).max()
-    assert np.abs(v).max() < 0.05, np.abs(v).max()
+    assert np.abs(x2 - x1).max() < rest.CREEP_LIMIT, np.abs(x2 - x1).max()
+    assert np.abs(v).max() < rest.SPEED_LIMIT, np.abs(v).max()
     # Still a stack: each box above the one below, none sunk into another.
     tops = [x2[s][:, 2].max() for s in slices]
     assert all(b > a + 0.3 for a, b in itertools.pairwise(tops)), tops
@@ -147,48 +131,24 @@ def test_stack_of_boxes_comes_to_rest(substeps):
 def test_pile_of_spheres_comes_to_rest(substeps):
     # 16 soft spheres in two and a half layers, dropped into a 1 m x 1 m box
     # of four static walls on the ground.
-    model, ball = _sphere_pile()
-    _check_pile_at_rest(model, ball, substeps)
+    _check_pile_at_rest(rest.sphere_pile(), substeps)
 
 
 @pytest.mark.parametrize("substeps", [2, 16])
 def test_pile_of_spheres_sleeps_at_rest(substeps):
     # The same pile with [sleep] (kernels/sleep.py): every sphere that stays within
     # 10 mm for half a second sleeps, and the pile rests at 2 substeps as well.
-    model, ball = _sphere_pile(sleep=True)
-    state = _check_pile_at_rest(model, ball, substeps)
+    state = _check_pile_at_rest(rest.sphere_pile(sleep=True), substeps)
     assert state.sleeping().all(), state.sleeping()
 
 
-def _sphere_pile(sleep: bool = False):
-    """16 soft spheres in two and a half layers over a 1 m x 1 m box of four static walls on the ground."""
-    ball = make_primitive("icosphere", subdivisions=1, radius=0.15)
-    b = ModelBuilder()
-    b.set_ground(0.0, 0.0, 0.6)
-    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
-    if sleep:
-        b.set_sleep(distance=0.01, time=0.5)
-    for axis in (0, 1):
-        for sign in (-1.0, 1.0):
-            center, half = [0.0, 0.0, 0.5], [0.5, 0.5, 0.5]
-            center[axis], half[axis] = 0.6 * sign, 0.1
-            b.add_box_collider(center, half, restitution=0.0, friction=0.6)
-    rng = np.random.default_rng(1)
-    positions = []
-    for layer, (n, offset) in enumerate([(3, 0.0), (2, 0.16), (3, 0.0), (2, 0.16)]):
-        for i, j in itertools.product(range(n), range(n)):
-            jitter = rng.uniform(-0.02, 0.02, 2)
-            positions.append((-0.33 + offset + 0.33 * i + jitter[0], -0.33 + offset + 0.33 * j + jitter[1],
-                              0.17 + 0.32 * layer))  # fmt: skip
-    soft = Material(model="quadratic", stiffness=3e4, beta=0.3, damping=3.0)
-    for p in positions[:16]:
-        b.add_object(ball.vertices, ball.faces, soft, position=p)
-    return b.finalize("cpu"), ball
+def _check_pile_at_rest(model, substeps: int):
+    """Settles the pile (``shapematch_warp/rest.py``); checks it apart, inside its box and at rest.
 
-
-def _check_pile_at_rest(model, ball, substeps: int):
-    """Settles the pile; checks it apart, inside its box and at rest; returns the state at 3 s."""
-    x1, x2, v, state = _settle_and_measure(model, substeps, threads=1)
+    Returns the state at 3 s.
+    """
+    ball = make_primitive("icosphere", subdivisions=1, radius=rest.BALL_RADIUS)
+    x1, x2, v, state = rest.settle_and_watch(model, substeps, threads=1)
     slices = _slices(model)
     # Apart, on the ground and inside the box.
     for a, b_ in itertools.permutations(range(len(slices)), 2):
@@ -196,8 +156,8 @@ def _check_pile_at_rest(model, ball, substeps: int):
     assert x2[:, 2].min() > -THICKNESS
     assert np.abs(x2[:, :2]).max() < 0.5 + THICKNESS
     # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
-    assert np.abs(x2 - x1).max() < 5e-3, np.abs(x2 - x1).max()
-    assert np.abs(v).max() < 0.05, np.abs(v).max()
+    assert np.abs(x2 - x1).max() < rest.CREEP_LIMIT, np.abs(x2 - x1).max()
+    assert np.abs(v).max() < rest.SPEED_LIMIT, np.abs(v).max()
     return state
 
 
