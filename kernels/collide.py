@@ -207,7 +207,16 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
       boxes at 2 substeps: creep 51 mm in the third second, 30 mm with this
       bound). The push-out writes no velocity here; the substep's velocity
       is the motion it made (``kernels/project.py``), so it counts as
-      motion like any other correction of the substep;
+      motion like any other correction of the substep. So each pass pushes
+      by at most ``max_push_speed`` x h (a speed of at most that per pass):
+      soft objects that sink deep into each other came apart at depth / h,
+      and the next contact pushed deeper still. Measured on the pile of 16
+      spheres (2 s, the worst vertex speed; free fall gives 2.1 m/s):
+      stiffness 300 reached 1330 m/s (linear, 8 and 16 substeps) and 1120
+      m/s (quadratic, 16), stiffness 1000 at 16 substeps 58 (linear) and
+      1010 m/s (quadratic); with 1 m/s at most 7.5 m/s, and 2.1–3.0 m/s from
+      stiffness 1000 up; with 0.3 m/s at most 2.8 m/s. The rest cases
+      (``shapematch rest``) were as before;
     - object velocity (``object_dv``, ``object_dw``): the objects as rigid
       bodies (centre-of-mass velocity V, angular velocity ω = I⁻¹ L, from
       :func:`object_motion_kernel`). An impulse through the contact point,
@@ -335,6 +344,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
         thickness: scalar,
         restitution: scalar,
         friction: scalar,
+        max_push_speed: scalar,
         # Step:
         object_offset: int,
         h: scalar,
@@ -479,8 +489,9 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                     wj = share * wj / wsum
                                     # Beyond the thickness (up to the reach), no push:
                                     # only the approach that would cross the thickness
-                                    # within this substep is stopped.
-                                    depth = wp.max(scalar(0.0), thickness - phi)
+                                    # within this substep is stopped. A push is at most
+                                    # max_push_speed x h (see collide_kernel).
+                                    depth = wp.min(wp.max(scalar(0.0), thickness - phi), max_push_speed * h)
                                     gap = wp.max(scalar(0.0), phi - thickness) / h
                                     # Velocity: the approach of the objects' rigid motions
                                     # at the contact point is stopped between the objects

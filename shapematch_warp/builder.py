@@ -481,6 +481,7 @@ class ModelBuilder:
         friction: float = 0.5,
         resolution: int = 32,
         iterations: int = 2,
+        max_push_speed: float = 1.0,
     ) -> None:
         """Makes objects collide with each other (see :class:`Collisions`; closed meshes)."""
         if not (math.isfinite(thickness) and thickness >= 0.0):
@@ -497,8 +498,15 @@ class ModelBuilder:
             raise ValueError(
                 f"collision iterations must be an integer in [1, {MAX_CONTACT_PROJECTIONS}], got {iterations}"
             )
+        if not (math.isfinite(max_push_speed) and max_push_speed > 0.0):
+            raise ValueError(f"collision max_push_speed must be finite and > 0 [m/s], got {max_push_speed}")
         self.collisions = Collisions(
-            float(thickness), float(restitution), float(friction), int(resolution), int(iterations)
+            float(thickness),
+            float(restitution),
+            float(friction),
+            int(resolution),
+            int(iterations),
+            float(max_push_speed),
         )
 
     def set_sleep(self, distance: float = 0.01, time: float = 0.5) -> None:

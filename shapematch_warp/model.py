@@ -46,6 +46,13 @@ class Collisions:
             positions and then resolves the contacts again
             (``kernels/project.py``). 1 is the cheapest; 2 lets a stack of
             stiff boxes rest at 2 substeps per frame.
+        max_push_speed: the most a contact pass pushes a vertex out, as a
+            speed [m/s]: depth <= max_push_speed x h per pass (a push is
+            motion of the substep, so its depth / h becomes velocity).
+            Deeper contacts come out over the next passes. Without it, soft
+            objects that sink deep into each other are shot apart: a pile of
+            16 spheres of stiffness 300 reached 1330 m/s (see
+            ``kernels/collide.py``).
     """
 
     thickness: float = 0.01
@@ -53,6 +60,7 @@ class Collisions:
     friction: float = 0.5
     resolution: int = 32
     iterations: int = 2
+    max_push_speed: float = 1.0
 
 
 @dataclass

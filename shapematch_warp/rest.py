@@ -74,15 +74,18 @@ def box_stack(sleep: bool = False) -> Model:
     return b.finalize("cpu")
 
 
-def sphere_pile(seed: int = 1, sleep: bool = False) -> Model:
+def sphere_pile(
+    seed: int = 1, sleep: bool = False, material: Material | None = None, max_push_speed: float = 1.0
+) -> Model:
     """16 soft spheres in two and a half layers over a 1 m x 1 m box of four static walls on the ground.
 
-    ``seed`` jitters each sphere's drop point by up to 2 cm in x and y.
+    ``seed`` jitters each sphere's drop point by up to 2 cm in x and y; ``material`` replaces the
+    spheres' (quadratic, k 3e4); ``max_push_speed``: see :class:`~shapematch_warp.model.Collisions`.
     """
     ball = _ball()
     b = ModelBuilder()
     b.set_ground(0.0, 0.0, 0.6)
-    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
+    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6, max_push_speed=max_push_speed)
     if sleep:
         b.set_sleep(distance=0.01, time=0.5)
     for axis in (0, 1):
@@ -98,7 +101,7 @@ def sphere_pile(seed: int = 1, sleep: bool = False) -> Model:
             positions.append((-0.33 + offset + 0.33 * i + jitter[0], -0.33 + offset + 0.33 * j + jitter[1],
                               0.17 + 0.32 * layer))  # fmt: skip
     for p in positions[:16]:
-        b.add_object(ball.vertices, ball.faces, _soft(), position=p)
+        b.add_object(ball.vertices, ball.faces, material or _soft(), position=p)
     return b.finalize("cpu")
 
 

@@ -26,6 +26,7 @@ default)::
     friction = 0.5            # Coulomb coefficient, >= 0
     resolution = 32           # signed distance grid nodes along a mesh's longest axis, 4..256
     iterations = 2            # projections per substep, 1..16 (kernels/project.py)
+    max_push_speed = 1.0      # a contact pass pushes a vertex out by at most this x h [m/s], > 0
 
     [sleep]                   # leave the table out: objects never sleep
     distance = 0.01           # an object none of whose vertices moves more than this [m], > 0,
@@ -133,7 +134,7 @@ _MISSING = object()
 
 _TOP_KEYS = ("simulation", "ground", "collisions", "sleep", "colliders", "objects")
 _SLEEP_KEYS = ("distance", "time")
-_COLLISIONS_KEYS = ("thickness", "restitution", "friction", "resolution", "iterations")
+_COLLISIONS_KEYS = ("thickness", "restitution", "friction", "resolution", "iterations", "max_push_speed")
 _COLLIDER_KEYS = {
     "plane": ("point", "normal"),
     "sphere": ("center", "radius"),
@@ -303,7 +304,9 @@ class Scene:
             builder.set_ground(g.height, g.restitution, g.friction)
         if self.collisions is not None:
             c = self.collisions
-            builder.set_collisions(c.thickness, c.restitution, c.friction, c.resolution, c.iterations)
+            builder.set_collisions(
+                c.thickness, c.restitution, c.friction, c.resolution, c.iterations, c.max_push_speed
+            )
         if self.sleep is not None:
             builder.set_sleep(self.sleep.distance, self.sleep.time)
         add = {
@@ -652,6 +655,7 @@ class _Reader:
             friction=t.number("friction", d.friction, ge=0.0),
             resolution=t.integer("resolution", d.resolution, ge=4, le=MAX_SDF_RESOLUTION),
             iterations=t.integer("iterations", d.iterations, ge=1, le=MAX_CONTACT_PROJECTIONS),
+            max_push_speed=t.number("max_push_speed", d.max_push_speed, gt=0.0, unit="m/s"),
         )
 
     def sleep(self, t: _Table) -> Sleep:

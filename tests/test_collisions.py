@@ -122,8 +122,8 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but it still creeps: 20 mm in the third second "
-            "(centres up to 0.024 m/s, vmax 0.080 m/s; 5.5-20 mm over 8 jitter seeds)",
+            "the pile stays apart and inside its box, but it still creeps: 11.5 mm in the third second "
+            "(vmax 0.064 m/s; 6.1-22.5 mm over 8 jitter seeds, shapematch rest)",
         ),
         16,
     ],
@@ -375,3 +375,34 @@ def test_object_motion_matches_numpy(precision):
     np.testing.assert_allclose(got_iinv @ reg, np.eye(3), atol=tol)
     np.testing.assert_allclose(got_w, np.linalg.solve(reg, inertia @ w), rtol=tol * 10)
     np.testing.assert_allclose(got_w, w, rtol=1e-5)
+
+
+@pytest.mark.parametrize("model", ["linear", "quadratic"])
+def test_a_pile_of_very_soft_spheres_is_not_shot_apart(model):
+    # Stiffness 300: the spheres sink deep into each other as they land. A push
+    # is motion of the substep, so each is capped at max_push_speed x h
+    # (kernels/collide.py). Uncapped, this pile reached 1330 m/s (linear) and
+    # 1120 m/s (quadratic) within 0.72 s; capped at the default 1 m/s, 4.3 and
+    # 4.2 m/s in 1 s (free fall onto the pile: about 2.1 m/s).
+    soft = Material(model=model, stiffness=300.0, beta=0.3, damping=3.0)
+    m = rest.sphere_pile(material=soft)
+    state = m.state()
+    solver = Solver(m, 1.0 / (60 * 16), threads=1)
+    for _ in range(60):
+        solver.advance(state, 16)
+        v = state.v.numpy()
+        assert np.isfinite(v).all()
+        assert np.abs(v).max() < 10.0, np.abs(v).max()
+    # Above the ground, and none deeper than the thickness in a wall (the walls leave
+    # their corners open: the softest spheres squeeze into those slots).
+    x = state.positions()
+    assert x[:, 2].min() > -THICKNESS
+    for wall in m.collider_specs:  # axis-aligned boxes
+        inside = np.all(np.abs(x - wall.position) < wall.size - THICKNESS, axis=1)
+        assert not inside.any(), x[inside]
+
+
+@pytest.mark.parametrize("speed", [0.0, -1.0, float("inf"), float("nan")])
+def test_max_push_speed_must_be_positive_and_finite(speed):
+    with pytest.raises(ValueError, match="max_push_speed"):
+        ModelBuilder().set_collisions(max_push_speed=speed)

@@ -68,6 +68,7 @@ def test_full_scene_parses_every_key():
         friction = 0.9
         resolution = 20
         iterations = 3
+        max_push_speed = 0.5
 
         [sleep]
         distance = 0.002
@@ -96,6 +97,7 @@ def test_full_scene_parses_every_key():
     assert scene.ground_half_size() == 7.0
     c = scene.collisions
     assert (c.thickness, c.restitution, c.friction, c.resolution, c.iterations) == (0.02, 0.1, 0.9, 20, 3)
+    assert c.max_push_speed == 0.5
     assert scene.build(device="cpu").collisions == c
     assert (scene.sleep.distance, scene.sleep.time) == (0.002, 0.75)
     assert scene.build(device="cpu").sleep == scene.sleep
@@ -534,6 +536,18 @@ BAD = [
         ">= 1, got 0",
     ),
     ("collisions-iterations-big", "[collisions]\niterations = 17\n" + BOX, "collisions.iterations", "<= 16"),
+    (
+        "collisions-push-speed-0",
+        "[collisions]\nmax_push_speed = 0\n" + BOX,
+        "collisions.max_push_speed",
+        "> 0",
+    ),
+    (
+        "collisions-push-speed-text",
+        '[collisions]\nmax_push_speed = "fast"\n' + BOX,
+        "collisions.max_push_speed",
+        "number",
+    ),
     (
         "collisions-iterations-float",
         "[collisions]\niterations = 1.5\n" + BOX,
