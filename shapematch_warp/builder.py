@@ -371,6 +371,28 @@ def _cluster_groups(rest: np.ndarray, w: np.ndarray, spec: Clusters) -> list[_Gr
     return [_group(rest, w, m.astype(np.int64)) for m in unique.values()]
 
 
+def _below_ground(box: Collider, ground: Ground | None) -> tuple[np.ndarray, np.ndarray]:
+    """A box collider's centre and half extents as the contact kernels see them [m].
+
+    A box standing on the ground (an upright box whose bottom face is at the
+    ground's height) is doubled downwards, into the ground, where nothing
+    goes: a vertex sliding along the ground under its foot is otherwise on
+    its bottom face, at distance 0, and is never pushed out. (A soft ball
+    pressed into such a wall had a vertex 43 mm under it.) The USD output
+    keeps the box as given.
+    """
+    if ground is None:
+        return box.position, box.size
+    for k in range(3):
+        if abs(box.rotation[2, k]) > 1.0 - 1.0e-9:  # local axis k is vertical
+            bottom = box.position[2] - box.size[k]
+            if abs(bottom - ground.height) <= 1.0e-9 * max(1.0, abs(ground.height), box.size[k]):
+                size = box.size.copy()
+                size[k] *= 2.0
+                return box.position - np.array([0.0, 0.0, box.size[k]]), size
+    return box.position, box.size
+
+
 def _rotation_matrix(rotation) -> np.ndarray:
     """3x3 rotation from None, a 3x3 matrix or a quaternion (x, y, z, w)."""
     if rotation is None:
@@ -781,10 +803,11 @@ class ModelBuilder:
         kind, pos, rot, size, ids, mat, lower, upper = [], [], [], [], [], [], [], []
         big = 1.0e30
         for c in cs:
+            position, half = _below_ground(c, self.ground) if c.kind == COLLIDER_BOX else (c.position, c.size)
             kind.append(c.kind)
-            pos.append(c.position)
+            pos.append(position)
             rot.append(c.rotation)
-            size.append(c.size)
+            size.append(half)
             mat.append((c.restitution, c.friction, 0.0))
             mesh_id = 0
             if c.kind == COLLIDER_PLANE:
@@ -792,8 +815,8 @@ class ModelBuilder:
             elif c.kind == COLLIDER_SPHERE:
                 lo, hi = c.position - c.size[0], c.position + c.size[0]
             elif c.kind == COLLIDER_BOX:
-                reach = np.abs(c.rotation) @ c.size
-                lo, hi = c.position - reach, c.position + reach
+                reach = np.abs(c.rotation) @ half
+                lo, hi = position - reach, position + reach
             else:
                 mesh = wp.Mesh(
                     points=wp.array(c.vertices, dtype=wp.vec3f, device=device),

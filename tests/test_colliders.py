@@ -113,3 +113,60 @@ def test_collider_parameters_are_checked():
         b.add_box_collider((0, 0, 0), (1, 1, 1), restitution=2.0)
     with pytest.raises(ValueError, match="faces"):
         b.add_mesh_collider(np.zeros((3, 3)), np.array([[0, 1, 5]]))
+
+
+def test_a_wall_standing_on_the_ground_has_no_seam_at_its_foot():
+    # A very soft ball (stiffness 300) is thrown at another, which it presses
+    # into a wall whose bottom face is at the ground's height. The contact
+    # kernels see that wall doubled into the ground (builder._below_ground):
+    # before, a vertex slid along the ground under the wall's foot, where it is
+    # on the wall's bottom face at distance 0, and was never pushed out (43 mm
+    # under the wall at 16 substeps).
+    ball = make_primitive("icosphere", subdivisions=2, radius=0.15)
+    b = ModelBuilder()
+    b.set_ground(0.0, 0.0, 0.6)
+    b.set_collisions(thickness=0.01, restitution=0.0, friction=0.6)
+    b.add_box_collider((1.0, 0.0, 0.5), (0.1, 1.0, 0.5), friction=0.6, name="wall")
+    soft = Material(model="quadratic", stiffness=300.0, beta=0.3, damping=3.0)
+    b.add_object(ball.vertices, ball.faces, soft, position=(0.0, 0.0, 0.3), velocity=(10.0, 0.0, 0.0))
+    b.add_object(ball.vertices, ball.faces, soft, position=(0.4, 0.02, 0.3))
+    model = b.finalize("cpu")
+    # The wall as given is what the USD writes.
+    wall = model.collider_specs[0]
+    np.testing.assert_array_equal(wall.position, [1.0, 0.0, 0.5])
+    np.testing.assert_array_equal(wall.size, [0.1, 1.0, 0.5])
+    state = model.state()
+    solver = Solver(model, 1.0 / 960, threads=1)
+    deepest = 0.0
+    for _ in range(60):  # 1 s
+        solver.advance(state, 16)
+        deepest = max(deepest, state.positions()[:, 0].max() - 0.9)
+    assert deepest <= 0.01, deepest
+
+
+def test_only_upright_boxes_on_the_ground_are_extended():
+    from shapematch_warp.builder import _below_ground
+    from shapematch_warp.kernels.contact import COLLIDER_BOX
+    from shapematch_warp.model import Collider, Ground
+
+    def box(center, half, rotation=None):
+        rotation = np.eye(3) if rotation is None else rotation
+        center, half = np.asarray(center, float), np.asarray(half, float)
+        return Collider("b", COLLIDER_BOX, center, rotation, half, 0.0, 0.5)
+
+    ground = Ground(0.5, 0.0, 0.5)
+    pos, size = _below_ground(box([0, 0, 1.0], [1, 2, 0.5]), ground)  # on the ground
+    np.testing.assert_allclose(pos, [0, 0, 0.5])
+    np.testing.assert_allclose(size, [1, 2, 1.0])  # top at 1.5 as before, bottom at -0.5
+    # On its side (local y vertical): its y half extent doubles.
+    turned = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    pos, size = _below_ground(box([0, 0, 2.5], [1, 2, 0.5], turned), ground)
+    np.testing.assert_allclose(pos, [0, 0, 0.5])
+    np.testing.assert_allclose(size, [1, 4, 0.5])
+    for c in (box([0, 0, 1.2], [1, 2, 0.5]), box([0, 0, 0.6], [1, 2, 0.5])):  # above, into the ground
+        pos, size = _below_ground(c, ground)
+        np.testing.assert_array_equal(pos, c.position)
+        np.testing.assert_array_equal(size, c.size)
+    tilted = box([0, 0, 1.0], [1, 2, 0.5], np.array([[1.0, 0, 0], [0, 0.8, -0.6], [0, 0.6, 0.8]]))
+    np.testing.assert_array_equal(_below_ground(tilted, ground)[1], tilted.size)
+    np.testing.assert_array_equal(_below_ground(box([0, 0, 1.0], [1, 2, 0.5]), None)[1], [1, 2, 0.5])
