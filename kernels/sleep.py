@@ -57,7 +57,6 @@ def measure_kernel(storage, compute, collisions: bool):
         object_offset: int,
         h: scalar,
         sleep_distance: scalar,
-        sleep_time: wp.float32,
         reach: scalar,
         bvh: wp.uint64,
         object_lower: wp.array(dtype=wp.vec3f),

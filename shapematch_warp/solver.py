@@ -330,7 +330,7 @@ class Solver:
         lower, upper = self._frame_out[:2]
         measure = [
             self._record(self._measure, count, [
-                m.object_vertex_start, first, s(self.dt), s(sleep.distance), wp.float32(sleep.time), s(reach),
+                m.object_vertex_start, first, s(self.dt), s(sleep.distance), s(reach),
                 bvh, lower, upper, state.x, state.v, state.asleep, state.still_time, state.still_from,
                 self._woken,
             ])
