@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .builder import Material, ModelBuilder
+from .builder import Material, ModelBuilder, _rotation_matrix
 from .meshes import make_primitive
 from .model import Model
 from .solver import Solver
@@ -139,13 +139,7 @@ def _resting_on_face(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
     else:
         half = 0.5 * math.atan2(s, c)
         q = np.array([*(math.sin(half) * axis / s), math.cos(half)])
-    x, y, z, w = q
-    rot = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
-    return q, float(-(v @ rot.T)[:, 2].min())
+    return q, float(-(v @ _rotation_matrix(q).T)[:, 2].min())
 
 
 def on_slope(mesh, angle_deg: float, friction: float, model: str = "quadratic", sleep: bool = False) -> Model:
