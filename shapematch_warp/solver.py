@@ -287,12 +287,12 @@ class Solver:
         return (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
 
     def _recorded(self, state: State) -> list:
-        """[step launches of every shard, state, collision stages or None, sleep stages], bound to ``state``.
+        """[step launches, state, collision stages or None, sleep stages, per-shard lists] of ``state``.
 
         Cached per state. The step launches are, for a collision substep, the
         first projection's (with the prediction); the other stages are
         :meth:`_contact_launches`'; the sleep stages :meth:`_sleep_launches`'
-        (empty without sleep).
+        (empty without sleep); the per-shard lists :meth:`_shard_launches`'.
         """
         key = self._state_key(state)
         entry = self._launches.get(key)
@@ -305,18 +305,17 @@ class Solver:
                 # this solver's buffers: a state new to the solver starts awake.
                 state.asleep.zero_()
                 state.still_time.zero_()
+            sleep = self._sleep_launches(state)
+            # Without contacts a shard's objects meet no other's, so its sleep
+            # stages follow its step within the shard.
+            per_shard = [[step, *(stage[k] for stage in sleep)] for k, step in enumerate(steps)]
             # Keep the state alive with its launches, so that its ids are not reused.
-            self._launches[key] = entry = [steps, state, contact, self._sleep_launches(state)]
+            self._launches[key] = entry = [steps, state, contact, sleep, per_shard]
         return entry
 
     def _shard_launches(self, state: State) -> list:
-        """Each shard's launches of a substep without contacts, bound to ``state``'s arrays (cached).
-
-        Without contacts a shard's objects meet no other's, so its sleep
-        stages follow its step within the shard.
-        """
-        steps, _state, _contact, sleep = self._recorded(state)
-        return [[step, *(stage[k] for stage in sleep)] for k, step in enumerate(steps)]
+        """Each shard's launches of a substep without contacts (step, then sleep) for ``state`` (cached)."""
+        return self._recorded(state)[4]
 
     def _sleep_launches(self, state: State) -> list:
         """[measure, update] launches of every shard (``kernels/sleep.py``), or [] without sleep."""
@@ -444,7 +443,7 @@ class Solver:
         return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True)
 
     def _substep_with_contacts(self, state: State) -> None:
-        steps, _state, stages, sleep = self._recorded(state)
+        steps, _state, stages, sleep, _per_shard = self._recorded(state)
         run = self._run_shards
         go = self._go
         contacts = 0.0
