@@ -605,7 +605,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
     local = storage == wp.float32  # positions relative to each object's origin (State.origin)
     t = types_for(compute)
     scalar = compute
-    vec3 = t.vec3
+    vec2, vec3 = t.vec2, t.vec3
     pair_count = pair_count_func(compute, shards)
     static_response, store = static_response_func(scalar, storage, local, ground, colliders)
     Colliders = collider_struct(storage)
@@ -636,6 +636,8 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
         origin: wp.array(dtype=wp.vec3d),
+        # What the substep's static contacts have held (kernels/contact.py), in/out:
+        static_held: wp.array(dtype=vec2),
     ):
         # One thread per object: an object without pairs this substep has
         # nothing to apply and returns at once (per vertex, even that test
@@ -675,10 +677,12 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
                 org = vec3(scalar(0.0))
                 if wp.static(local):
                     org = vec3(origin[o])
-                xn, vn = static_response(
+                xn, vn, held = static_response(
                     vec3(x[i]) + sdx, vec3(v[i]) + sdv, org, ground_height, ground_restitution,
-                    ground_friction, static_colliders, scalar(NO_BOUNCE), h,
+                    ground_friction, static_colliders, scalar(NO_BOUNCE), h, static_held[i],
                 )  # fmt: skip
+                if wp.static(ground or colliders):
+                    static_held[i] = held
                 store(x, i, xn, org, ground_height)
                 v[i] = st.vec3(vn)
 

@@ -58,24 +58,38 @@ def collider_struct(scalar):
 
 @functools.cache
 def contact_response_func(scalar):
-    """Returns ``respond(x, v, n, phi, restitution, friction, bounce_speed, h) -> (x, v)``.
+    """Returns ``respond(x, v, n, phi, restitution, friction, bounce_speed, h, held) -> (x, v, held)``.
 
-    ``x`` is the vertex after its update x_old + h v, ``phi`` < 0 its signed
-    distance into the collider and ``n`` the collider's outward normal there:
+    ``x`` is the vertex after its update x_old + h v, ``phi`` its signed
+    distance to the collider (< 0 inside) and ``n`` the collider's outward
+    normal there. ``held`` = (D, B) [m] is what the vertex's static contacts
+    did earlier in the same substep: D the depth they pushed it out by, B the
+    friction they may still remove (see :func:`touches_func`); (0, 0) for the
+    first response of a substep:
 
-    - position: pushed out by -phi along n (a projection: no sinking);
-    - friction (Coulomb, in position form): the projection is a normal
-      velocity change of -phi/h, so the tangential velocity may change by at
-      most friction x (-phi/h); it is reduced by that much (stopping at zero,
-      never reversing), and the position follows the reduced velocity, so a
-      vertex held by static friction does not creep;
-    - normal velocity: reflected with the restitution when moving in faster
-      than ``bounce_speed``, else zeroed, so resting contact does not chatter.
+    - position: pushed out by -phi along n where phi < 0 (a projection: no
+      sinking); D += -phi;
+    - friction (Coulomb, in position form): a push of depth d is a normal
+      velocity change of d/h, so it adds friction x d to B, and the
+      tangential velocity is reduced by up to B/h (stopping at zero, never
+      reversing; B keeps what is left), the position following the reduced
+      velocity, so a vertex held by static friction does not creep. The
+      budget is the substep's, not one response's: a collision substep
+      responds several times (``kernels/project.py``), and a vertex pushed
+      out in its prediction was otherwise free in the later responses that
+      found it on the surface, not inside: there the contacts' pushes slid
+      it, and the shape match turned a held vertex into a roll;
+    - normal velocity: where phi < 0, reflected with the restitution when
+      moving in faster than ``bounce_speed``, else zeroed, so resting contact
+      does not chatter.
 
     On a slope of angle θ, each substep's gravity h g sin θ tangential against
     a projection h² g cos θ deep: a vertex stays put iff friction >= tan θ.
+    With ``v`` the substep's motion so far (a projection's response), the
+    friction acts on all of the substep's tangential motion.
     """
-    vec3 = types_for(scalar).vec3
+    t = types_for(scalar)
+    vec2, vec3 = t.vec2, t.vec3
 
     @wp.func
     def respond(
@@ -87,27 +101,56 @@ def contact_response_func(scalar):
         friction: scalar,
         bounce_speed: scalar,
         h: scalar,
+        held: vec2,
     ):
-        depth = -phi
+        depth = wp.max(scalar(0.0), -phi)
+        budget = held[1] + friction * depth
         vn = wp.dot(v, n)
         vt = v - vn * n
         lt = wp.length(vt)
-        vt_new = vec3(scalar(0.0))
+        vt_new = vt
         if lt > scalar(0.0):
-            vt_new = vt * wp.max(scalar(0.0), scalar(1.0) - friction * depth / (h * lt))
+            removed = wp.min(lt, budget / h)
+            vt_new = vt * ((lt - removed) / lt)
+            budget = budget - h * removed
         vn_new = vn
-        if vn < scalar(0.0):
+        if phi < scalar(0.0) and vn < scalar(0.0):
             vn_new = wp.where(-vn > bounce_speed, -restitution * vn, scalar(0.0))
-        return x + depth * n + h * (vt_new - vt), vt_new + vn_new * n
+        return x + depth * n + h * (vt_new - vt), vt_new + vn_new * n, vec2(held[0] + depth, budget)
 
     return respond
 
 
 @functools.cache
+def touches_func(scalar):
+    """Returns ``touches(phi, held) -> bool``: does a vertex at signed distance phi take a static response?
+
+    Inside (phi < 0), or pushed out earlier in the substep (``held``, see
+    :func:`contact_response_func`) and still no farther out than that push
+    (phi <= D): a vertex projected onto a surface lies on it, and the next
+    response must still hold it by friction. The push is the tolerance: it
+    scales with the step, and a vertex that did leave the surface by more
+    than it was pushed has left the contact.
+    """
+    vec2 = types_for(scalar).vec2
+
+    @wp.func
+    def touches(phi: scalar, held: vec2):
+        return phi < scalar(0.0) or (held[0] > scalar(0.0) and phi <= held[0])
+
+    return touches
+
+
+@functools.cache
 def ground_response_func(scalar):
-    """Returns ``ground(x, v, height, restitution, friction, bounce_speed, h) -> (x, v)`` for z = height."""
-    vec3 = types_for(scalar).vec3
+    """Returns ``ground(x, v, height, restitution, friction, bounce_speed, h, held) -> (x, v, held)``.
+
+    The ground is the plane z = height; ``held`` as in :func:`contact_response_func`.
+    """
+    t = types_for(scalar)
+    vec2, vec3 = t.vec2, t.vec3
     respond = contact_response_func(scalar)
+    touches = touches_func(scalar)
 
     @wp.func
     def ground(
@@ -118,14 +161,18 @@ def ground_response_func(scalar):
         friction: scalar,
         bounce_speed: scalar,
         h: scalar,
+        held: vec2,
     ):
         xo = x
         vo = v
-        if x[2] < height:
+        ho = held
+        phi = x[2] - height
+        if touches(phi, held):
             up = vec3(scalar(0.0), scalar(0.0), scalar(1.0))
-            xo, vo = respond(x, v, up, x[2] - height, restitution, friction, bounce_speed, h)
-            xo = vec3(xo[0], xo[1], height)  # exactly on the plane, whatever the rounding
-        return xo, vo
+            xo, vo, ho = respond(x, v, up, phi, restitution, friction, bounce_speed, h, held)
+            if phi < scalar(0.0):
+                xo = vec3(xo[0], xo[1], height)  # exactly on the plane, whatever the rounding
+        return xo, vo, ho
 
     return ground
 
@@ -213,35 +260,41 @@ def collider_distance_func(scalar):
 
 @functools.cache
 def static_contacts_func(scalar, storage):
-    """Returns ``static_contacts(x, v, colliders, bounce_speed, h) -> (x, v)``: every static collider in turn.
+    """Returns ``static_contacts(x, v, colliders, bounce_speed, h, held) -> (x, v, held)``.
+
+    Every static collider in turn; ``held`` as in :func:`contact_response_func`.
 
     ``colliders`` is the :func:`collider_struct` of ``storage`` precision; the
     arithmetic is in ``scalar`` precision. A collider is skipped where the
-    point is outside its world box.
+    point is outside its world box (widened by the depth held so far).
     """
     t = types_for(scalar)
-    vec3, mat33 = t.vec3, t.mat33
+    vec2, vec3, mat33 = t.vec2, t.vec3, t.mat33
     Colliders = collider_struct(storage)
     distance = collider_distance_func(scalar)
     respond = contact_response_func(scalar)
+    touches = touches_func(scalar)
 
     @wp.func
-    def static_contacts(x: vec3, v: vec3, colliders: Colliders, bounce_speed: scalar, h: scalar):
+    def static_contacts(x: vec3, v: vec3, colliders: Colliders, bounce_speed: scalar, h: scalar, held: vec2):
         xo = x
         vo = v
+        ho = held
         for c in range(colliders.kind.shape[0]):
-            lo = vec3(colliders.lower[c])
-            hi = vec3(colliders.upper[c])
+            # The world box, widened by what the substep pushed the vertex out
+            # (a vertex held on a face may lie that far outside it, see touches).
+            lo = vec3(colliders.lower[c]) - vec3(ho[0])
+            hi = vec3(colliders.upper[c]) + vec3(ho[0])
             if xo[0] >= lo[0] and xo[1] >= lo[1] and xo[2] >= lo[2]:
                 if xo[0] <= hi[0] and xo[1] <= hi[1] and xo[2] <= hi[2]:
                     phi, n = distance(
                         colliders.kind[c], vec3(colliders.position[c]), mat33(colliders.rotation[c]),
                         vec3(colliders.size[c]), colliders.mesh[c], xo,
                     )  # fmt: skip
-                    if phi < scalar(0.0):
+                    if touches(phi, ho):
                         mat = vec3(colliders.material[c])
-                        xo, vo = respond(xo, vo, n, phi, mat[0], mat[1], bounce_speed, h)
-        return xo, vo
+                        xo, vo, ho = respond(xo, vo, n, phi, mat[0], mat[1], bounce_speed, h, ho)
+        return xo, vo, ho
 
     return static_contacts
 
@@ -275,15 +328,18 @@ def store_above_func(scalar, storage):
 def static_response_func(scalar, storage, local: bool, ground: bool, colliders: bool):
     """Returns the ground and static-collider response of one vertex, and its store.
 
-    ``respond(x, v, origin, height, restitution, friction, colliders, bounce_speed, h) -> (x, v)``
+    ``respond(x, v, origin, height, restitution, friction, colliders, bounce_speed, h, held) -> (x, v, held)``
     applies the ground (if ``ground``) and the static colliders (if
-    ``colliders``) in world coordinates. With ``local`` positions (offsets from
+    ``colliders``) in world coordinates; ``held``: what the vertex's static
+    contacts did earlier in the substep (:func:`contact_response_func`).
+    With ``local`` positions (offsets from
     a float64 origin) the offset takes the response's change only, so an
     untouched vertex keeps its digits. ``store(x, i, x_new, origin, height)``
     writes x[i] in storage precision, rounded up onto the ground where it
     would land a rounding error below it (:func:`store_above_func`).
     """
-    vec3 = types_for(scalar).vec3
+    t = types_for(scalar)
+    vec2, vec3 = t.vec2, t.vec3
     svec3 = types_for(storage).vec3
     Colliders = collider_struct(storage)
     ground_response = ground_response_func(scalar)
@@ -301,19 +357,21 @@ def static_response_func(scalar, storage, local: bool, ground: bool, colliders: 
         static_colliders: Colliders,
         bounce_speed: scalar,
         h: scalar,
+        held: vec2,
     ):
         xw = x
         if wp.static(local):
             xw = x + origin
         xo = xw
         vo = v
+        ho = held
         if wp.static(ground):
-            xo, vo = ground_response(xo, vo, height, restitution, friction, bounce_speed, h)
+            xo, vo, ho = ground_response(xo, vo, height, restitution, friction, bounce_speed, h, ho)
         if wp.static(colliders):
-            xo, vo = static_contacts(xo, vo, static_colliders, bounce_speed, h)
+            xo, vo, ho = static_contacts(xo, vo, static_colliders, bounce_speed, h, ho)
         if wp.static(local):
-            return x + (xo - xw), vo
-        return xo, vo
+            return x + (xo - xw), vo, ho
+        return xo, vo, ho
 
     @wp.func
     def store(x: wp.array(dtype=svec3), i: int, xn: vec3, origin: vec3, height: scalar):

@@ -23,7 +23,13 @@ the whole object. ``Collisions.iterations`` times:
    restore as much as one substep of alpha, v = (x - x_old) / h + v_extra,
    and the ground and colliders again, without bounce;
 2. the object-object contacts (``kernels/collide.py``), which read that
-   velocity and move the vertices.
+   velocity and move the vertices (and the ground and colliders again).
+
+A vertex meets the ground and colliders several times in a substep; each
+response starts from what the earlier ones held (``static_held``: the depth
+pushed out so far and the friction left, ``kernels/contact.py``), so a vertex
+pushed out in the prediction is still held by friction where a later
+response finds it on the surface rather than inside.
 
 Last, :func:`velocity_kernel` sets the velocity of every object the contacts
 moved to the motion of the substep, v = (x - x_old) / h + v_extra.

@@ -84,7 +84,9 @@ class StepFeatures:
             ground and colliders with their bounce, what of v the motion does
             not explain kept in v_extra; the origin moves here, once per
             substep); then x += alpha (g(x) - x), v = (x - x_old)/h +
-            v_extra, the ground and colliders without bounce.
+            v_extra, the ground and colliders without bounce (each static
+            response holding what the substep's earlier ones held,
+            ``static_held``, see ``kernels/project.py``).
     """
 
     linear: bool = True
@@ -187,7 +189,7 @@ def step_kernel(scalar, features: StepFeatures):
     local = storage == wp.float32
     st = types_for(storage)
     t = types_for(scalar)
-    vec3, vec9, mat33, mat39, mat99, quat = t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
+    vec2, vec3, vec9, mat33, mat39, mat99, quat = t.vec2, t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
     static_response, store = static_response_func(scalar, storage, local, f.ground, f.colliders)
     nearest_volume_preserving = nearest_volume_preserving_func(scalar)
@@ -376,13 +378,17 @@ def step_kernel(scalar, features: StepFeatures):
         colliders: Colliders,
         bounce_speed: scalar,
     ):
-        # x + h v, then the ground and static colliders (with their bounce).
+        # x + h v, then the ground and static colliders (with their bounce), the
+        # first static response of a substep; also returns what it held
+        # (kernels/contact.py).
         xn = xi + h * vi
+        held = vec2(scalar(0.0))
         if wp.static(f.ground or f.colliders):
-            xn, vi = static_response(
-                xn, vi, org, ground_height, ground_restitution, ground_friction, colliders, bounce_speed, h
-            )
-        return xn, vi
+            xn, vi, held = static_response(
+                xn, vi, org, ground_height, ground_restitution, ground_friction, colliders, bounce_speed, h,
+                held,
+            )  # fmt: skip
+        return xn, vi, held
 
     @wp.func
     def integrate(
@@ -403,6 +409,7 @@ def step_kernel(scalar, features: StepFeatures):
         v: wp.array(dtype=st.vec3),
         x_old: wp.array(dtype=st.vec3),
         v_extra: wp.array(dtype=vec3),
+        static_held: wp.array(dtype=vec2),
         diag_goal: wp.array(dtype=st.vec3),
     ):
         # Moves vertex i towards its goal x[i] + d (org: the object's origin).
@@ -418,12 +425,14 @@ def step_kernel(scalar, features: StepFeatures):
             xn = xi + h * (ah * d)
             vi = (xn - vec3(x_old[i])) / h + v_extra[i]
             if wp.static(f.ground or f.colliders):
-                xn, vi = static_response(
+                # The substep's static contacts so far hold it (kernels/contact.py).
+                xn, vi, held = static_response(
                     xn, vi, org, ground_height, ground_restitution, ground_friction, colliders,
-                    scalar(NO_BOUNCE), h,
+                    scalar(NO_BOUNCE), h, static_held[i],
                 )  # fmt: skip
+                static_held[i] = held
         else:
-            xn, vi = advance(
+            xn, vi, _held = advance(
                 xi, keep * vec3(v[i]) + ah * d + hg, h, org, ground_height, ground_restitution,
                 ground_friction, colliders, bounce_speed,
             )  # fmt: skip
@@ -476,6 +485,8 @@ def step_kernel(scalar, features: StepFeatures):
         # A collision substep's (``project``): the positions at its start, the velocity not from motion:
         x_old: wp.array(dtype=st.vec3),
         v_extra: wp.array(dtype=vec3),
+        # ... and what its static contacts have held so far (kernels/contact.py):
+        static_held: wp.array(dtype=vec2),
         # Out, for the contact stage (collisions only):
         object_lower: wp.array(dtype=wp.vec3f),
         object_upper: wp.array(dtype=wp.vec3f),
@@ -530,11 +541,15 @@ def step_kernel(scalar, features: StepFeatures):
                         if vertex_pinned[i] != wp.uint8(0):
                             v[i] = st.vec3(storage(0.0))
                             v_extra[i] = vec3(scalar(0.0))
+                            if wp.static(f.ground or f.colliders):
+                                static_held[i] = vec2(scalar(0.0))
                             continue
-                    xn, vi = advance(
+                    xn, vi, held = advance(
                         xi, keep * vec3(v[i]) + hg, h, org, ground_height, ground_restitution,
                         ground_friction, colliders, bounce_speed,
                     )  # fmt: skip
+                    if wp.static(f.ground or f.colliders):
+                        static_held[i] = held
                     store(x, i, xn, org, ground_height)
                     v_extra[i] = vi - (vec3(x[i]) - xi) / h
                     v[i] = st.vec3(vi)
@@ -603,7 +618,8 @@ def step_kernel(scalar, features: StepFeatures):
                 d = (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
                 xn = integrate(
                     i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                    ground_friction, bounce_speed, colliders, org, x, v, x_old, v_extra, diag_goal,
+                    ground_friction, bounce_speed, colliders, org, x, v, x_old, v_extra, static_held,
+                    diag_goal,
                 )  # fmt: skip
                 if wp.static(f.collisions):
                     new_m += scalar(vertex_mass[i])
@@ -672,7 +688,8 @@ def step_kernel(scalar, features: StepFeatures):
                     vertex_goal_sum[i] = vec3(scalar(0.0))
                     xn = integrate(
                         i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                        ground_friction, bounce_speed, colliders, org, x, v, x_old, v_extra, diag_goal,
+                        ground_friction, bounce_speed, colliders, org, x, v, x_old, v_extra, static_held,
+                        diag_goal,
                     )  # fmt: skip
                     if wp.static(f.collisions):
                         new_m += scalar(vertex_mass[i])

@@ -26,6 +26,7 @@ class Types:
 
     Attributes:
         scalar: ``wp.float32`` or ``wp.float64``.
+        vec2: 2-vector.
         vec3: 3-vector.
         vec9: 9-vector, the quadratic rest coordinates q~ = [x, y, z, x², y², z², xy, yz, zx].
         mat33: 3x3 matrix.
@@ -35,6 +36,7 @@ class Types:
     """
 
     scalar: type
+    vec2: type
     vec3: type
     vec9: type
     mat33: type
@@ -51,6 +53,7 @@ def types_for(scalar) -> Types:
     f32 = scalar == wp.float32
     return Types(
         scalar=scalar,
+        vec2=wp.vec2f if f32 else wp.vec2d,
         vec3=wp.vec3f if f32 else wp.vec3d,
         vec9=wp.types.vector(9, scalar),
         mat33=wp.mat33f if f32 else wp.mat33d,

@@ -224,6 +224,7 @@ class Solver:
                 self._contacts = None
                 self._x_old = wp.zeros(1, dtype=st.vec3)
                 self._v_extra = wp.zeros(1, dtype=ct.vec3)
+                self._static_held = wp.zeros(1, dtype=ct.vec2)
                 self._frame_out = [
                     wp.zeros(1, dtype=wp.vec3f), wp.zeros(1, dtype=wp.vec3f),
                     wp.zeros(1, dtype=st.vec3), wp.zeros(1, dtype=st.mat33),
@@ -263,6 +264,8 @@ class Solver:
             self._object_inv_mass = wp.array(np.where(pinned, 0.0, 1.0 / mass), dtype=self._compute)
             self._x_old = wp.zeros(m.vertex_count, dtype=st.vec3)
             self._v_extra = wp.zeros(m.vertex_count, dtype=ct.vec3)
+            # What each vertex's static contacts held in the substep so far (kernels/contact.py).
+            self._static_held = wp.zeros(m.vertex_count, dtype=ct.vec2)
             self._contacts = m.collisions
         ground, colliders = m.ground is not None, len(m.collider_specs) > 0
         sleep = m.sleep is not None
@@ -362,7 +365,7 @@ class Solver:
                 start, s(self.dt), self.object_alpha, self.object_keep, s(self.bounce_speed), s(plastic_h),
                 predicting,
                 state.x, state.v, state.group_rotation, state.group_plastic, state.origin, state.asleep,
-                self.vertex_goal_sum, self._x_old, self._v_extra, *self._frame_out,
+                self.vertex_goal_sum, self._x_old, self._v_extra, self._static_held, *self._frame_out,
                 d.centroid, d.apq, d.rotation, d.transform, d.goal,
             ]  # fmt: skip
             out.append(self._record(self.kernel, count, inputs))
@@ -432,7 +435,7 @@ class Solver:
                         m.object_vertex_start,
                         self._contact_dx, self._contact_dv, self._contact_n, self._object_dv, self._object_dw,
                         self._object_n, self._object_com,
-                        state.x, state.v, state.origin,
+                        state.x, state.v, state.origin, self._static_held,
                     ]  # fmt: skip
                     apply.append(launch(self._apply, count, inputs))
                 relaxation.append((motion, collide, apply))

@@ -170,3 +170,68 @@ def test_only_upright_boxes_on_the_ground_are_extended():
     tilted = box([0, 0, 1.0], [1, 2, 0.5], np.array([[1.0, 0, 0], [0, 0.8, -0.6], [0, 0.6, 0.8]]))
     np.testing.assert_array_equal(_below_ground(tilted, ground)[1], tilted.size)
     np.testing.assert_array_equal(_below_ground(box([0, 0, 1.0], [1, 2, 0.5]), None)[1], [1, 2, 0.5])
+
+
+def _held_responses(first_z, second_z, second_v, friction=0.5, h=0.01):
+    """Two ground responses of one vertex in one substep (the second one starting from what the first held).
+
+    Returns (x, v, held) after each, float64, ground at z = 0.
+    """
+    from shapematch_warp.kernels.contact import collider_struct, static_response_func
+
+    vec2, vec3 = wp.vec2d, wp.vec3d
+    respond, _store = static_response_func(wp.float64, wp.float64, False, True, False)
+    Colliders = collider_struct(wp.float64)
+    colliders = Colliders()  # none: the ground alone (its arrays are not read)
+
+    @wp.kernel(module="unique")
+    def twice(pos: wp.array(dtype=vec3), vel: wp.array(dtype=vec3), out: wp.array(dtype=vec3),
+              held_out: wp.array(dtype=vec2), colliders: Colliders):  # fmt: skip
+        zero = wp.float64(0.0)
+        x1, v1, held = respond(
+            pos[0], vel[0], vec3(zero), zero, zero, wp.float64(friction), colliders, wp.float64(1.0e30),
+            wp.float64(h), vec2(zero),
+        )  # fmt: skip
+        x2, v2, held2 = respond(
+            pos[1], vel[1], vec3(zero), zero, zero, wp.float64(friction), colliders, wp.float64(1.0e30),
+            wp.float64(h), held,
+        )  # fmt: skip
+        out[0] = x1
+        out[1] = v1
+        out[2] = x2
+        out[3] = v2
+        held_out[0] = held
+        held_out[1] = held2
+
+    pos = wp.array([[0.0, 0.0, first_z], [0.0, 0.0, second_z]], dtype=vec3, device="cpu")
+    vel = wp.array([[0.0, 0.0, -1.0], second_v], dtype=vec3, device="cpu")
+    out = wp.zeros(4, dtype=vec3, device="cpu")
+    held = wp.zeros(2, dtype=vec2, device="cpu")
+    wp.launch(twice, dim=1, inputs=[pos, vel, out, held, colliders], device="cpu")
+    return out.numpy(), held.numpy()
+
+
+def test_a_vertex_pushed_out_earlier_in_the_substep_is_still_held_on_the_surface():
+    # First response: 2 mm under the ground, pushed out (D = 2 mm, friction budget
+    # 0.5 x 2 mm = 1 mm). Second: the vertex lies on the surface (not inside) and
+    # slides at 0.05 m/s, 0.5 mm in the substep: the budget holds it (the
+    # projections' and contact passes' responses of a collision substep).
+    out, held = _held_responses(-2e-3, 0.0, [0.05, 0.0, 0.0])
+    assert out[0][2] == 0.0 and out[1][2] == 0.0  # pushed out, the approach stopped
+    np.testing.assert_allclose(held[0], [2e-3, 1e-3], rtol=1e-12)
+    np.testing.assert_allclose(out[3], [0.0, 0.0, 0.0], atol=1e-15)  # stuck
+    np.testing.assert_allclose(out[2], [-5e-4, 0.0, 0.0], rtol=1e-12)  # moved back by the 0.5 mm slide
+    np.testing.assert_allclose(held[1], [2e-3, 5e-4], rtol=1e-12)  # what is left of the budget
+    # Sliding faster than the budget: 2 mm in the substep, reduced by the 1 mm left.
+    out, held = _held_responses(-2e-3, 0.0, [0.2, 0.0, 0.0])
+    np.testing.assert_allclose(out[3], [0.1, 0.0, 0.0], rtol=1e-12)
+    assert held[1][1] == 0.0
+    # Farther above the surface than it was pushed (3 mm > 2 mm): it has left the contact.
+    out, held = _held_responses(-2e-3, 3e-3, [0.05, 0.0, 0.0])
+    np.testing.assert_allclose(out[3], [0.05, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(held[1], held[0], rtol=1e-12)
+    # The first response of a substep alone is the one of a Müller substep: a vertex
+    # on the surface, not inside, is not touched.
+    out, held = _held_responses(0.0, 0.0, [0.05, 0.0, 0.0])
+    np.testing.assert_allclose(out[1], [0.0, 0.0, -1.0])
+    np.testing.assert_allclose(out[3], [0.05, 0.0, 0.0])

@@ -122,8 +122,8 @@ def test_stack_of_boxes_comes_to_rest(substeps):
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but it still creeps: 11.5 mm in the third second "
-            "(vmax 0.064 m/s; 6.1-22.5 mm over 8 jitter seeds, shapematch rest)",
+            "the pile stays apart and inside its box, but it is not still: 5.0 mm in the third second "
+            "and vmax 0.150 m/s at its end (4.9-14.3 mm over 8 jitter seeds, shapematch rest)",
         ),
         16,
     ],
