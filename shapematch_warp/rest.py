@@ -11,8 +11,9 @@ Cases (SI units; collisions with thickness 10 mm, restitution 0):
 
 - ``stack``: 5 soft boxes (0.4 m, linear, k 3e4, friction 0.8) on the ground;
 - ``pile``: 16 soft spheres (42-vertex icospheres of radius 0.15 m,
-  quadratic, k 3e4, friction 0.6) dropped in two and a half layers into a
-  1 m x 1 m box of four static walls; seed 1 is the tests' drop;
+  quadratic, k 3e4, friction 0.6) dropped pole down in two and a half
+  layers into a 1 m x 1 m box of four static walls; seed 1 is the tests'
+  drop; ``pile_turned``: the same, each sphere turned at random;
 - ``pyramid``: 4 such spheres, 3 free on the ground in a triangle and one on
   top. Rigid perfect spheres stand still if friction >= tan(β / 2) = 0.33 at
   the sphere contacts (β = 36.6°, the top-base line's angle from the
@@ -75,12 +76,18 @@ def box_stack(sleep: bool = False) -> Model:
 
 
 def sphere_pile(
-    seed: int = 1, sleep: bool = False, material: Material | None = None, max_push_speed: float = 1.0
+    seed: int = 1,
+    sleep: bool = False,
+    material: Material | None = None,
+    max_push_speed: float = 1.0,
+    turned: bool = False,
 ) -> Model:
     """16 soft spheres in two and a half layers over a 1 m x 1 m box of four static walls on the ground.
 
     ``seed`` jitters each sphere's drop point by up to 2 cm in x and y; ``material`` replaces the
     spheres' (quadratic, k 3e4); ``max_push_speed``: see :class:`~shapematch_warp.model.Collisions`.
+    The spheres fall pole down (as ``make_primitive`` makes them: on a vertex, a balance that
+    tips), or with ``turned`` each turned at random (uniform rotations, seeded by ``seed``).
     """
     ball = _ball()
     b = ModelBuilder()
@@ -100,8 +107,13 @@ def sphere_pile(
             jitter = rng.uniform(-0.02, 0.02, 2)
             positions.append((-0.33 + offset + 0.33 * i + jitter[0], -0.33 + offset + 0.33 * j + jitter[1],
                               0.17 + 0.32 * layer))  # fmt: skip
+    turns = np.random.default_rng(1000 + seed)
     for p in positions[:16]:
-        b.add_object(ball.vertices, ball.faces, material or _soft(), position=p)
+        rotation = None
+        if turned:
+            q = turns.normal(size=4)
+            rotation = tuple(q / np.linalg.norm(q))
+        b.add_object(ball.vertices, ball.faces, material or _soft(), position=p, rotation=rotation)
     return b.finalize("cpu")
 
 
@@ -178,6 +190,7 @@ class Case:
 CASES: dict[str, Case] = {
     "stack": Case(lambda seed, sleep: box_stack(sleep)),
     "pile": Case(lambda seed, sleep: sphere_pile(seed, sleep), seeded=True),
+    "pile_turned": Case(lambda seed, sleep: sphere_pile(seed, sleep, turned=True), seeded=True),
     "pyramid": Case(lambda seed, sleep: sphere_pyramid(sleep)),
     "ball_on_slope": Case(lambda seed, sleep: ball_on_slope(sleep=sleep)),
     "box_on_slope": Case(lambda seed, sleep: box_on_slope(sleep=sleep)),

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 
 from shapematch_warp import rest
@@ -66,3 +67,20 @@ def test_rest_command_rejects_bad_arguments(args, message, capsys, tmp_path):
 def test_rest_command_rejects_a_bad_substep_list(capsys):
     assert cli_main(["rest", "--substeps", "2,x"]) == 2
     assert "expected integers" in capsys.readouterr().err
+
+
+def test_the_turned_pile_drops_the_same_spheres_turned():
+    pole = rest.sphere_pile(3).state().positions()
+    turned = rest.sphere_pile(3, turned=True).state().positions()
+    again = rest.sphere_pile(3, turned=True).state().positions()
+    n = len(pole) // 16
+    for k in range(16):
+        a, b = pole[k * n : (k + 1) * n], turned[k * n : (k + 1) * n]
+        # The same drop point (centroid) and the same sphere (distances to it), turned.
+        np.testing.assert_allclose(a.mean(0), b.mean(0), atol=1e-6)
+        np.testing.assert_allclose(
+            np.linalg.norm(a - a.mean(0), axis=1), np.linalg.norm(b - b.mean(0), axis=1), atol=1e-6
+        )
+        assert np.abs(a - b).max() > 1e-3
+    np.testing.assert_array_equal(turned, again)  # seeded
+    assert "pile_turned" in rest.CASES and rest.CASES["pile_turned"].seeded
