@@ -24,6 +24,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import warp as wp
@@ -78,6 +79,16 @@ class Diagnostics:
     rotation: wp.array
     transform: wp.array
     goal: wp.array
+
+
+class _Recorded(NamedTuple):
+    """A state's recorded launches (:meth:`Solver._recorded`)."""
+
+    steps: list  # step-kernel launches of every shard (a collision substep's first projection)
+    state: State  # kept alive with its launches, so that its ids are not reused
+    contact: dict | None  # the collision substep's other stages (Solver._contact_launches)
+    sleep: list  # [measure, update] launches of every shard, [] without sleep
+    per_shard: list  # each shard's substep without contacts: step, then its sleep stages
 
 
 def _split_shards(model: Model, n: int) -> list[tuple[int, int]]:
@@ -199,7 +210,7 @@ class Solver:
         else:
             self.shards = [(0, model.object_count)]
         self._pool = ThreadPoolExecutor(len(self.shards) - 1) if len(self.shards) > 1 else None
-        self._launches: dict[tuple, list] = {}
+        self._launches: dict[tuple, _Recorded] = {}
         # Wall time [s] of the substep stages, with object-object contacts (CPU launches are synchronous).
         self.phase_seconds = {"step": 0.0, "contacts": 0.0}
         self._graphs: dict[tuple, list] = {}
@@ -289,13 +300,12 @@ class Solver:
     def _state_key(state: State) -> tuple:
         return (id(state.x), id(state.v), id(state.group_rotation), id(state.group_plastic))
 
-    def _recorded(self, state: State) -> list:
-        """[step launches, state, collision stages or None, sleep stages, per-shard lists] of ``state``.
+    def _recorded(self, state: State) -> _Recorded:
+        """The recorded launches of a substep bound to ``state`` (cached per state).
 
-        Cached per state. The step launches are, for a collision substep, the
-        first projection's (with the prediction); the other stages are
-        :meth:`_contact_launches`'; the sleep stages :meth:`_sleep_launches`'
-        (empty without sleep); the per-shard lists :meth:`_shard_launches`'.
+        The step launches are, for a collision substep, the first projection's
+        (with the prediction); the other stages are :meth:`_contact_launches`';
+        the sleep stages :meth:`_sleep_launches`' (empty without sleep).
         """
         key = self._state_key(state)
         entry = self._launches.get(key)
@@ -312,13 +322,12 @@ class Solver:
             # Without contacts a shard's objects meet no other's, so its sleep
             # stages follow its step within the shard.
             per_shard = [[step, *(stage[k] for stage in sleep)] for k, step in enumerate(steps)]
-            # Keep the state alive with its launches, so that its ids are not reused.
-            self._launches[key] = entry = [steps, state, contact, sleep, per_shard]
+            self._launches[key] = entry = _Recorded(steps, state, contact, sleep, per_shard)
         return entry
 
     def _shard_launches(self, state: State) -> list:
         """Each shard's launches of a substep without contacts (step, then sleep) for ``state`` (cached)."""
-        return self._recorded(state)[4]
+        return self._recorded(state).per_shard
 
     def _sleep_launches(self, state: State) -> list:
         """[measure, update] launches of every shard (``kernels/sleep.py``), or [] without sleep."""
@@ -446,7 +455,8 @@ class Solver:
         return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True)
 
     def _substep_with_contacts(self, state: State) -> None:
-        steps, _state, stages, sleep, _per_shard = self._recorded(state)
+        recorded = self._recorded(state)
+        steps, stages, sleep = recorded.steps, recorded.contact, recorded.sleep
         run = self._run_shards
         go = self._go
         contacts = 0.0
