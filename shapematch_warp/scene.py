@@ -84,6 +84,7 @@ builder reuse their rest-shape work: 10 000 copies build in about a second.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import os
@@ -303,10 +304,9 @@ class Scene:
             g = self.ground
             builder.set_ground(g.height, g.restitution, g.friction)
         if self.collisions is not None:
-            c = self.collisions
-            builder.set_collisions(
-                c.thickness, c.restitution, c.friction, c.resolution, c.iterations, c.max_push_speed
-            )
+            # By field name: set_collisions takes the Collisions fields, so a new one
+            # cannot be dropped or shifted here.
+            builder.set_collisions(**dataclasses.asdict(self.collisions))
         if self.sleep is not None:
             builder.set_sleep(self.sleep.distance, self.sleep.time)
         add = {
