@@ -65,6 +65,16 @@ REACH = 1.5
 # (see collide_kernel). Measured on the stack at 2 substeps: 0 lets the rims slip
 # 9 cm past each other; 1 makes an offset box lean further (creep 26 mm); 0.6: 14 mm.
 TWO_SIDED = 0.6
+# Share of a pair's penetration (below the thickness) that one pass pushes out
+# (an under-relaxation: the passes and the next substeps close the rest).
+# With the whole of it, a resting contact between rigid-like objects overshoots:
+# the push dents the touching vertices, the next fit undoes the dent into the
+# contact and the pass pushes again, a 2-substep cycle whose vertex speed the
+# pile's vmax is, and which kept the pile and the pyramid of spheres moving.
+# Measured with `shapematch rest` and 10 s runs (8 drops): 1 (no relaxation)
+# 0.5, 0.4, 0.3, 0.25, 0.2 in BENCHMARKS.md ("Rest stability"); 0.3: creep of
+# the pile at 16 substeps in the tenth second median 0.7 mm (2.2 with 1).
+PUSH_RELAXATION = 0.3
 
 
 @functools.cache
@@ -196,7 +206,8 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
       sideways, and the blend points up. Where the surfaces are smooth the
       two agree;
     - position (``dx``, vertex level, split by the vertices' inverse masses):
-      the gap is opened back to ``thickness`` along the normal, and the
+      the gap is opened :data:`PUSH_RELAXATION` of the way back to
+      ``thickness`` along the normal, and the
       relative tangential displacement of the substep, h (v_i - v_j)_t, is
       removed while it is within ``friction`` x the normal correction
       (sticking, so a resting stack does not creep), else reduced by that
@@ -489,9 +500,13 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                     wj = share * wj / wsum
                                     # Beyond the thickness (up to the reach), no push:
                                     # only the approach that would cross the thickness
-                                    # within this substep is stopped. A push is at most
+                                    # within this substep is stopped. A pass pushes out
+                                    # PUSH_RELAXATION of the penetration, at most
                                     # max_push_speed x h (see collide_kernel).
-                                    depth = wp.min(wp.max(scalar(0.0), thickness - phi), max_push_speed * h)
+                                    depth = wp.min(
+                                        scalar(PUSH_RELAXATION) * wp.max(scalar(0.0), thickness - phi),
+                                        max_push_speed * h,
+                                    )
                                     gap = wp.max(scalar(0.0), phi - thickness) / h
                                     # Velocity: the approach of the objects' rigid motions
                                     # at the contact point is stopped between the objects

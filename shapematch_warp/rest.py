@@ -14,10 +14,11 @@ Cases (SI units; collisions with thickness 10 mm, restitution 0):
   quadratic, k 3e4, friction 0.6) dropped pole down in two and a half
   layers into a 1 m x 1 m box of four static walls; seed 1 is the tests'
   drop; ``pile_turned``: the same, each sphere turned at random;
-- ``pyramid``: 4 such spheres, 3 free on the ground in a triangle and one on
-  top. Rigid perfect spheres stand still if friction >= tan(β / 2) = 0.33 at
-  the sphere contacts (β = 36.6°, the top-base line's angle from the
-  vertical), and the case has 0.6;
+- ``pyramid``: 4 such spheres, 3 free on the ground in a triangle, each set
+  on a face (on its pole vertex, as ``make_primitive`` makes it, a lone
+  sphere tips), and one on top. Rigid perfect spheres stand still if
+  friction >= tan(β / 2) = 0.33 at the sphere contacts (β = 36.6°, the
+  top-base line's angle from the vertical), and the case has 0.6;
 - ``ball_on_slope``: one sphere resting on a face, gravity tilted by 6° (a
   6° slope, friction 0.6). The 42-vertex polyhedron tips over an edge of
   its face only beyond 9.0°, so it should stay put;
@@ -118,7 +119,7 @@ def sphere_pile(
 
 
 def sphere_pyramid(sleep: bool = False) -> Model:
-    """3 soft spheres free on the ground (centres 0.32 m apart) and a fourth on top of them."""
+    """3 soft spheres free on the ground, each on a face (centres 0.32 m apart), and a fourth on top."""
     ball = _ball()
     b = ModelBuilder()
     b.set_ground(0.0, 0.0, 0.6)
@@ -127,11 +128,12 @@ def sphere_pyramid(sleep: bool = False) -> Model:
         b.set_sleep()
     spacing = 2 * BALL_RADIUS + 2 * THICKNESS
     ring = spacing / math.sqrt(3.0)
+    # On a face: a sphere on its pole vertex is balanced on a point and tips.
+    q, height = _resting_on_face(ball.vertices, ball.faces)
     for k in range(3):
         a = 2.0 * math.pi * k / 3.0
-        b.add_object(
-            ball.vertices, ball.faces, _soft(), position=(ring * math.cos(a), ring * math.sin(a), 0.15)
-        )
+        position = (ring * math.cos(a), ring * math.sin(a), height)
+        b.add_object(ball.vertices, ball.faces, _soft(), position=position, rotation=tuple(q))
     top = 0.15 + spacing * math.sqrt(2.0 / 3.0) + 0.02
     b.add_object(ball.vertices, ball.faces, _soft(), position=(0.0, 0.0, top))
     return b.finalize("cpu")

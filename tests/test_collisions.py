@@ -117,13 +117,33 @@ def test_stack_of_boxes_comes_to_rest(substeps):
         assert penetration_depths(x2[slices[a + 1]], x2[slices[a]], box.faces).max() <= THICKNESS
 
 
+@pytest.mark.parametrize("substeps", [2, 16])
+def test_pyramid_of_spheres_comes_to_rest(substeps):
+    # 3 spheres free on the ground, each on a face, and one on top: with friction
+    # 0.6 at their contacts it stands (rigid spheres need tan(β/2) = 0.33). With
+    # the whole penetration pushed out in every pass (no PUSH_RELAXATION), it
+    # crept 8.6 mm in the third second at 16 substeps, vmax 0.137 m/s.
+    model = rest.sphere_pyramid()
+    x1, x2, v, _ = rest.settle_and_watch(model, substeps)
+    assert np.abs(x2 - x1).max() < rest.CREEP_LIMIT, np.abs(x2 - x1).max()
+    assert np.abs(v).max() < rest.SPEED_LIMIT, np.abs(v).max()
+    # Still a pyramid: the top sphere on the three, none sunk into another.
+    slices = _slices(model)
+    ball = make_primitive("icosphere", subdivisions=1, radius=rest.BALL_RADIUS)
+    centres = np.array([x2[s].mean(axis=0) for s in slices])
+    assert centres[3, 2] > centres[:3, 2].max() + 0.2, centres
+    for a in range(3):
+        assert penetration_depths(x2[slices[3]], x2[slices[a]], ball.faces).max() <= THICKNESS
+        assert penetration_depths(x2[slices[a]], x2[slices[3]], ball.faces).max() <= THICKNESS
+
+
 @pytest.mark.parametrize(
     "substeps",
     [
         _known(
             2,
-            "the pile stays apart and inside its box, but it is not still: 5.0 mm in the third second "
-            "and vmax 0.150 m/s at its end (4.9-14.3 mm over 8 jitter seeds, shapematch rest)",
+            "the pile stays apart and inside its box, but it is not still: 6.1 mm in the third second "
+            "and vmax 0.055 m/s at its end (3.6-14.4 mm over 8 jitter seeds, shapematch rest)",
         ),
         16,
     ],
