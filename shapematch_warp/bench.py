@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .args import device, int_at_least
 from .builder import Clusters, Material, ModelBuilder, quad_coords
 from .kernels.stream import stream_kernel
 from .meshes import make_primitive
@@ -334,12 +335,16 @@ def main(argv: list[str] | None = None) -> int:
         argv.remove("--pile")
         return pile_main(argv)
     p = argparse.ArgumentParser(prog="shapematch bench", description=__doc__.split("\n")[0])
-    p.add_argument("--device", default=None, help="Warp device (default: Warp's default)")
-    p.add_argument("--objects", type=int, default=None, help="override the object count of every row")
-    p.add_argument("--substeps", type=int, default=8, help="substeps per measured frame")
-    p.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (best is kept)")
+    p.add_argument("--device", type=device, default=None, help="Warp device (default: Warp's default)")
+    p.add_argument(
+        "--objects", type=int_at_least(1), default=None, help="override the object count of every row"
+    )
+    p.add_argument("--substeps", type=int_at_least(1), default=8, help="substeps per measured frame")
+    p.add_argument(
+        "--repeats", type=int_at_least(1), default=5, help="repetitions per measurement (best is kept)"
+    )
     p.add_argument("--polar", default="svd64", choices=["svd", "svd64", "iterative"])
-    p.add_argument("--threads", type=int, default=None, help="CPU shards (default: CPU count)")
+    p.add_argument("--threads", type=int_at_least(1), default=None, help="CPU shards (default: CPU count)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy baseline (slow)")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
     p.add_argument("--only", default=None, help="run only rows whose name contains this")
@@ -348,12 +353,15 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="compare the feature-free kernel with the all-features one on feature-free objects",
     )
-    args = p.parse_args(argv)
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
     wp.config.log_level = wp.LOG_WARNING
-    if args.device:
+    if args.device is not None:
         wp.set_device(args.device)
     big, small = (1000, 10000) if not args.quick else (20, 50)
-    if args.objects:
+    if args.objects is not None:
         big = small = args.objects
     models = ("rigid", "linear", "quadratic")
     if args.features:

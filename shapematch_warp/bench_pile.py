@@ -27,7 +27,8 @@ import time
 import numpy as np
 import warp as wp
 
-from .builder import Material, ModelBuilder
+from .args import int_at_least, int_list
+from .builder import MAX_CONTACT_PROJECTIONS, Material, ModelBuilder
 from .meshes import make_primitive
 from .solver import Solver
 
@@ -100,19 +101,29 @@ def measure(
 def main(argv: list[str] | None = None) -> int:
     """Runs the pile benchmark and prints a Markdown table."""
     p = argparse.ArgumentParser(prog="shapematch bench --pile", description=__doc__.split("\n")[0])
-    p.add_argument("--sizes", default="100,1000,10000", help="object counts, comma separated")
-    p.add_argument("--substeps", type=int, default=8)
-    p.add_argument("--settle", type=int, default=30, help="frames before timing (the pile forms)")
-    p.add_argument("--frames", type=int, default=5, help="frames timed")
-    p.add_argument("--iterations", default="2", help="projections per substep, comma separated")
+    p.add_argument(
+        "--sizes", type=int_list(), default=[100, 1000, 10000], help="object counts, comma separated"
+    )
+    p.add_argument("--substeps", type=int_at_least(1), default=8)
+    p.add_argument("--settle", type=int_at_least(0), default=30, help="frames before timing (the pile forms)")
+    p.add_argument("--frames", type=int_at_least(1), default=5, help="frames timed")
+    p.add_argument(
+        "--iterations",
+        type=int_list(1, MAX_CONTACT_PROJECTIONS),
+        default=[2],
+        help=f"projections per substep (1 to {MAX_CONTACT_PROJECTIONS}), comma separated",
+    )
     p.add_argument("--sleep", action="store_true", help="also time each pile with [sleep]")
-    args = p.parse_args(argv)
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
     wp.config.log_level = wp.LOG_WARNING
-    counts = [int(n) for n in args.iterations.split(",")]
+    counts = args.iterations
     sleeps = [False, True] if args.sleep else [False]
     rows = [
-        measure(int(n), args.substeps, args.settle, args.frames, k, sleep)
-        for n in args.sizes.split(",")
+        measure(n, args.substeps, args.settle, args.frames, k, sleep)
+        for n in args.sizes
         for k in counts
         for sleep in sleeps
     ]

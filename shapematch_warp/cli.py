@@ -26,6 +26,7 @@ import sys
 import time
 from typing import TextIO
 
+from .args import int_at_least, resolve_device
 from .errors import ShapematchError, SimulationError
 from .meshes import MeshError
 from .quality import QUALITY_PRESETS
@@ -95,21 +96,6 @@ class ProgressBar:
             self._drawn = False
 
 
-def _int_at_least(minimum: int):
-    """An argparse ``type`` for integers >= ``minimum``."""
-
-    def parse(text: str) -> int:
-        try:
-            n = int(text)
-        except ValueError:
-            n = None
-        if n is None or n < minimum:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
-        return n
-
-    return parse
-
-
 def _register_run(subparsers) -> None:
     p = subparsers.add_parser(
         "run",
@@ -121,7 +107,7 @@ def _register_run(subparsers) -> None:
         "-o", "--output", metavar="OUT.usd", help="output file (.usd, .usdc or .usda); default SCENE.usd here"
     )
     p.add_argument(
-        "--frames", type=_int_at_least(0), metavar="N", help="frames after frame 0 (default: the scene's)"
+        "--frames", type=int_at_least(0), metavar="N", help="frames after frame 0 (default: the scene's)"
     )
     p.add_argument("--device", metavar="DEVICE", help="Warp device, e.g. cpu or cuda:0 (default: Warp's)")
     p.add_argument("--precision", choices=("float32", "float64"), help="override the scene's precision")
@@ -133,7 +119,7 @@ def _register_run(subparsers) -> None:
     )
     p.add_argument(
         "--threads",
-        type=_int_at_least(1),
+        type=int_at_least(1),
         metavar="N",
         help="CPU threads launching shards (default: CPU count)",
     )
@@ -157,11 +143,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     device = None
     if args.device is not None:
         try:
-            device = wp.get_device(args.device)
-        except (ValueError, RuntimeError) as exc:
-            no_cuda = args.device.startswith("cuda") and wp.get_cuda_device_count() == 0
-            hint = "; this machine has no CUDA device, use --device cpu" if no_cuda else ""
-            _error(f"--device {args.device}: {exc}{hint}")
+            device = resolve_device(args.device)
+        except ValueError as exc:
+            _error(f"--device {args.device}: {exc}")
             return 2
 
     bar = ProgressBar()

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .args import int_at_least, int_list
 from .builder import Material, ModelBuilder, _rotation_matrix
 from .meshes import make_primitive
 from .model import Model
@@ -273,23 +274,13 @@ def markdown(rows: Sequence[Row], sleep: bool) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected integers >= 1, got {text!r}")
-    return values
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="shapematch rest", description=__doc__.split("\n")[0])
     p.add_argument(
         "--cases", default=",".join(CASES), help=f"comma-separated, of: {', '.join(CASES)} (default all)"
     )
     p.add_argument(
-        "--substeps", type=_int_list, default=[2, 16], help="substeps per 60 Hz frame (default 2,16)"
+        "--substeps", type=int_list(), default=[2, 16], help="substeps per 60 Hz frame (default 2,16)"
     )
     p.add_argument(
         "--seeds", type=int, default=8, help="drops of the seeded cases (the pile), seeds 1..N (default 8)"
@@ -299,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--sleep", action="store_true", help="run with [sleep] (defaults) and report the share asleep"
     )
-    p.add_argument("--threads", type=int, default=1, help="CPU threads per run (default 1)")
+    p.add_argument("--threads", type=int_at_least(1), default=1, help="CPU threads per run (default 1)")
     p.add_argument("--markdown", type=Path, help="also write the table to this file")
     try:
         args = p.parse_args(argv)

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .args import device, int_at_least, number_above, number_at_least
 from .scene import Scene, load_scene
 
 __all__ = [
@@ -692,23 +693,51 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "-o", "--out", default="out/tradeoff", metavar="DIR", help="output folder (made if missing)"
     )
-    p.add_argument("--frames", type=int, default=None, help=f"frames per run (default {DEFAULT_FRAMES})")
     p.add_argument(
-        "--objects", type=int, default=DEFAULT_MAX_OBJECTS, help="keep at most this many objects per scene"
+        "--frames", type=int_at_least(1), default=None, help=f"frames per run (default {DEFAULT_FRAMES})"
     )
-    p.add_argument("--ref-start", type=int, default=64, help="substeps of the first reference run")
-    p.add_argument("--ref-max", type=int, default=4096, help="cap of the reference's substeps per frame")
-    p.add_argument("--ref-tol", type=float, default=1.0e-6, help="reference convergence tolerance / L")
-    p.add_argument("--threads", type=int, default=1, help="CPU threads of the measured runs (default 1)")
+    p.add_argument(
+        "--objects",
+        type=int_at_least(1),
+        default=DEFAULT_MAX_OBJECTS,
+        help="keep at most this many objects per scene",
+    )
+    p.add_argument(
+        "--ref-start", type=int_at_least(1), default=64, help="substeps of the first reference run"
+    )
+    p.add_argument(
+        "--ref-max", type=int_at_least(1), default=4096, help="cap of the reference's substeps per frame"
+    )
+    p.add_argument(
+        "--ref-tol", type=number_above(0), default=1.0e-6, help="reference convergence tolerance / L"
+    )
+    p.add_argument(
+        "--threads", type=int_at_least(1), default=1, help="CPU threads of the measured runs (default 1)"
+    )
     p.add_argument(
         "--friction",
-        type=float,
+        type=number_at_least(0),
         default=None,
         help="replace every scene's ground friction (0: contacts converge in h; see docs/tradeoff.md)",
     )
-    p.add_argument("--device", default=None, help="Warp device (default: Warp's)")
+    p.add_argument("--device", type=device, default=None, help="Warp device (default: Warp's)")
     p.add_argument("--quick", action="store_true", help="a few runs of a few frames: a smoke test")
-    args = p.parse_args(argv)
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    out = Path(args.out)
+    problem = None
+    if args.ref_max < args.ref_start:
+        problem = f"--ref-max ({args.ref_max}) must be >= --ref-start ({args.ref_start})"
+    else:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            problem = f"--out: cannot make folder {str(out)!r}: {exc.strerror or exc}"
+    if problem:
+        print(f"shapematch tradeoff: error: {problem}", file=sys.stderr)
+        return 2
 
     import warp as wp
 
@@ -716,13 +745,11 @@ def main(argv: list[str] | None = None) -> int:
     scenes = args.scenes or [str(_SCENES_DIR / s) for s in DEFAULT_SCENES]
     if args.quick:
         scenes = scenes[:1]
-        frames = args.frames or 6
+        frames = args.frames if args.frames is not None else 6
         ref_start, ref_max = 8, 32
     else:
-        frames = args.frames or DEFAULT_FRAMES
+        frames = args.frames if args.frames is not None else DEFAULT_FRAMES
         ref_start, ref_max = args.ref_start, args.ref_max
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
 
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
