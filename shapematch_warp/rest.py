@@ -54,7 +54,8 @@ SPEED_LIMIT = 0.05  # [m/s] at its end
 BALL_RADIUS = 0.15  # [m]
 
 
-def _ball():
+def ball_mesh():
+    """The rest cases' sphere: a 42-vertex icosphere of radius :data:`BALL_RADIUS`."""
     return make_primitive("icosphere", subdivisions=1, radius=BALL_RADIUS)
 
 
@@ -91,7 +92,7 @@ def sphere_pile(
     The spheres fall pole down (as ``make_primitive`` makes them: on a vertex, a balance that
     tips), or with ``turned`` each turned at random (uniform rotations, seeded by ``seed``).
     """
-    ball = _ball()
+    ball = ball_mesh()
     b = ModelBuilder()
     b.set_ground(0.0, 0.0, 0.6)
     b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6, max_push_speed=max_push_speed)
@@ -121,7 +122,7 @@ def sphere_pile(
 
 def sphere_pyramid(sleep: bool = False) -> Model:
     """3 soft spheres free on the ground, each on a face (centres 0.32 m apart), and a fourth on top."""
-    ball = _ball()
+    ball = ball_mesh()
     b = ModelBuilder()
     b.set_ground(0.0, 0.0, 0.6)
     b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
@@ -172,7 +173,7 @@ def on_slope(mesh, angle_deg: float, friction: float, model: str = "quadratic", 
 
 def ball_on_slope(angle_deg: float = 6.0, sleep: bool = False) -> Model:
     """One soft sphere on one of its faces on a slope of ``angle_deg`` (friction 0.6)."""
-    return on_slope(_ball(), angle_deg, 0.6, sleep=sleep)
+    return on_slope(ball_mesh(), angle_deg, 0.6, sleep=sleep)
 
 
 def box_on_slope(angle_deg: float = 40.0, sleep: bool = False) -> Model:

@@ -129,7 +129,7 @@ def test_pyramid_of_spheres_comes_to_rest(substeps):
     assert np.abs(v).max() < rest.SPEED_LIMIT, np.abs(v).max()
     # Still a pyramid: the top sphere on the three, none sunk into another.
     slices = _slices(model)
-    ball = make_primitive("icosphere", subdivisions=1, radius=rest.BALL_RADIUS)
+    ball = rest.ball_mesh()
     centres = np.array([x2[s].mean(axis=0) for s in slices])
     assert centres[3, 2] > centres[:3, 2].max() + 0.2, centres
     for a in range(3):
@@ -167,7 +167,7 @@ def _check_pile_at_rest(model, substeps: int):
 
     Returns the state at 3 s.
     """
-    ball = make_primitive("icosphere", subdivisions=1, radius=rest.BALL_RADIUS)
+    ball = rest.ball_mesh()
     x1, x2, v, state = rest.settle_and_watch(model, substeps, threads=1)
     slices = _slices(model)
     # Apart, on the ground and inside the box.
