@@ -75,6 +75,9 @@ TWO_SIDED = 0.6
 # 0.5, 0.4, 0.3, 0.25, 0.2 in BENCHMARKS.md ("Rest stability"); 0.3: creep of
 # the pile at 16 substeps in the tenth second median 0.7 mm (2.2 with 1).
 PUSH_RELAXATION = 0.3
+# A pair sticks (its anchor holds) while its tangential impulse is inside this
+# share of Coulomb's cone: at the cone's edge it slides, and the anchor moves.
+STICK = 0.999
 
 
 @functools.cache
@@ -104,7 +107,11 @@ def impulse_struct(compute):
     for a pair that approached faster than the bounce speed), ``partner``
     (object B, -1 for none); ``warm_normal``, ``warm_tangent`` and ``warm_partner``, the
     same at the end of the last substep (where a pair persists, its
-    relaxation restarts from them). Per object, shape [O]: ``written`` (1 if
+    relaxation restarts from them); ``anchor``, where the pair stuck: the
+    contact point in B's rest frame (F_B⁻¹ (p - c_B)) when it last started
+    sticking, and ``anchor_partner`` (B, -1 for none; kept while the pair
+    persists from substep to substep, see :func:`collide_kernel`). Per object,
+    shape [O]: ``written`` (1 if
     any of its vertices' entries is set this substep) and ``warm`` (1 if any
     of its last-substep entries is set), so that :func:`carry_impulses_kernel`
     visits only the vertices of objects in contact.
@@ -121,6 +128,8 @@ def impulse_struct(compute):
         warm_partner: wp.array(dtype=wp.int32)
         written: wp.array(dtype=wp.int32)
         warm: wp.array(dtype=wp.int32)
+        anchor: wp.array(dtype=t.vec3)
+        anchor_partner: wp.array(dtype=wp.int32)
 
     return Impulses
 
@@ -137,6 +146,8 @@ def make_impulses(compute, vertex_count: int, object_count: int, device=None):
     out.warm_partner = wp.full(vertex_count, -1, dtype=wp.int32, device=device)
     out.written = wp.zeros(object_count, dtype=wp.int32, device=device)
     out.warm = wp.zeros(object_count, dtype=wp.int32, device=device)
+    out.anchor = wp.zeros(vertex_count, dtype=t.vec3, device=device)
+    out.anchor_partner = wp.full(vertex_count, -1, dtype=wp.int32, device=device)
     return out
 
 
@@ -147,7 +158,8 @@ def carry_impulses_kernel(compute):
     An object whose pairs set impulses in the last substep moves them to the
     ``warm_*`` fields and clears its own; one whose last-substep entries are
     older than that clears them (a pair restarts only from the substep just
-    before).
+    before). A vertex keeps its anchor only while its pair persists (the
+    last substep's partner is the anchor's).
     """
     vec3 = types_for(compute).vec3
     scalar = compute
@@ -158,6 +170,8 @@ def carry_impulses_kernel(compute):
         o = wp.tid() + object_offset
         if impulses.written[o] != 0:
             for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
+                if impulses.partner[i] != impulses.anchor_partner[i]:
+                    impulses.anchor_partner[i] = -1
                 impulses.warm_normal[i] = impulses.normal[i]
                 impulses.warm_tangent[i] = impulses.tangent[i]
                 impulses.warm_partner[i] = impulses.partner[i]
@@ -169,6 +183,7 @@ def carry_impulses_kernel(compute):
         elif impulses.warm[o] != 0:
             for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
                 impulses.warm_partner[i] = -1
+                impulses.anchor_partner[i] = -1
             impulses.warm[o] = 0
 
     return carry_impulses
@@ -211,7 +226,14 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
       relative tangential displacement of the substep, h (v_i - v_j)_t, is
       removed while it is within ``friction`` x the normal correction
       (sticking, so a resting stack does not creep), else reduced by that
-      much (sliding). The normal correction is the push-out or, where larger,
+      much (sliding). While the pair's rigid-body friction impulse (below)
+      is inside Coulomb's cone (:data:`STICK`), i is also pulled back to the
+      point of B where the pair started sticking (``impulses.anchor``, B's
+      actual surface as for phi; at most ``max_push_speed`` x h a pass, no
+      velocity): each substep's slide is stopped only up to what the passes
+      converge to, and what they leave adds up. Measured on the pile of 16
+      spheres at 2 substeps, seconds 9-10: its sphere-sphere contacts slid
+      0.6-0.7 mm a second (median), anchored 0.1. The normal correction is the push-out or, where larger,
       the approach stopped (below) times h: at rest the gap is held at the
       thickness by stopping the approach, with next to no push-out, and a
       bound by the push-out alone let the contact slide (the stack of 5
@@ -590,13 +612,39 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                     normal = wp.max(depth, h * (dvn - Vn_stop))
                                     dt = h * (vrel - vn * n)
                                     lt = wp.length(dt)
-                                    corr_t = vec3(scalar(0.0))
+                                    slide = vec3(scalar(0.0))
                                     if lt > scalar(0.0):
-                                        corr_t = -dt * wp.min(scalar(1.0), friction * normal / lt)
+                                        slide = -dt * wp.min(scalar(1.0), friction * normal / lt)
+                                    corr_t = slide
+                                    if kept:
+                                        # Static friction anchored (see collide_kernel): while
+                                        # the objects' impulses stick, i is held to the point
+                                        # of B where the pair stuck, not only against this
+                                        # substep's slide.
+                                        # B's point is its rest point under B's fit, moved by
+                                        # j's own displacement from the fit (B's actual surface,
+                                        # as for phi): against the fitted point alone, the dents
+                                        # going and coming every substep pulled i with them
+                                        # (the pyramid at 2 substeps crept 8.9 mm, 1.0 with j's).
+                                        dent_j = vec3(x[j]) - fit_j
+                                        off_t = vec3(scalar(0.0))
+                                        anchored = impulses.anchor_partner[i] == b
+                                        if anchored:
+                                            off = p - (c + F * impulses.anchor[i] + dent_j)
+                                            off_t = off - wp.dot(off, n) * n
+                                        sticking = new_n > scalar(0.0) and wp.length(new_t) < (
+                                            scalar(STICK) * friction * new_n
+                                        )
+                                        if sticking and anchored:
+                                            lt_off = wp.length(off_t)
+                                            corr_t = -off_t * wp.min(scalar(1.0), max_push_speed * h / lt_off)
+                                        else:
+                                            impulses.anchor[i] = F_inv * (p - c - dent_j)
+                                            impulses.anchor_partner[i] = b
                                     corr = depth * n + corr_t
                                     # The sliding is reduced in velocity as the positions
-                                    # are; the push-out itself writes none.
-                                    dvel = corr_t / h + dvn * n
+                                    # are (the anchor's pull and the push-out write none).
+                                    dvel = slide / h + dvn * n
                                     wp.atomic_add(dx, shard, i, wi * corr)
                                     wp.atomic_add(dx, shard, j, -wj * corr)
                                     wp.atomic_add(dv, shard, i, wi * dvel)
@@ -692,7 +740,7 @@ def apply_kernel(storage, compute, shards: int, ground: bool, colliders: bool):
                 org = vec3(scalar(0.0))
                 if wp.static(local):
                     org = vec3(origin[o])
-                xn, vn, held = static_response(
+                xn, vn, held, _bounced = static_response(
                     vec3(x[i]) + sdx, vec3(v[i]) + sdv, org, ground_height, ground_restitution,
                     ground_friction, static_colliders, scalar(NO_BOUNCE), h, static_held[i],
                 )  # fmt: skip

@@ -58,7 +58,9 @@ def collider_struct(scalar):
 
 @functools.cache
 def contact_response_func(scalar):
-    """Returns ``respond(x, v, n, phi, restitution, friction, bounce_speed, h, held) -> (x, v, held)``.
+    """Returns one static contact's response of a vertex.
+
+    ``respond(x, v, n, phi, restitution, friction, bounce_speed, h, held) -> (x, v, held, bounced)``.
 
     ``x`` is the vertex after its update x_old + h v, ``phi`` its signed
     distance to the collider (< 0 inside) and ``n`` the collider's outward
@@ -80,8 +82,8 @@ def contact_response_func(scalar):
       found it on the surface, not inside: there the contacts' pushes slid
       it, and the shape match turned a held vertex into a roll;
     - normal velocity: where phi < 0, reflected with the restitution when
-      moving in faster than ``bounce_speed``, else zeroed, so resting contact
-      does not chatter.
+      moving in faster than ``bounce_speed`` (``bounced``: it came out moving
+      away), else zeroed, so resting contact does not chatter.
 
     On a slope of angle θ, each substep's gravity h g sin θ tangential against
     a projection h² g cos θ deep: a vertex stays put iff friction >= tan θ.
@@ -116,7 +118,8 @@ def contact_response_func(scalar):
         vn_new = vn
         if phi < scalar(0.0) and vn < scalar(0.0):
             vn_new = wp.where(-vn > bounce_speed, -restitution * vn, scalar(0.0))
-        return x + depth * n + h * (vt_new - vt), vt_new + vn_new * n, vec2(held[0] + depth, budget)
+        bounced = vn_new > scalar(0.0) and vn < scalar(0.0)
+        return x + depth * n + h * (vt_new - vt), vt_new + vn_new * n, vec2(held[0] + depth, budget), bounced
 
     return respond
 
@@ -143,7 +146,9 @@ def touches_func(scalar):
 
 @functools.cache
 def ground_response_func(scalar):
-    """Returns ``ground(x, v, height, restitution, friction, bounce_speed, h, held) -> (x, v, held)``.
+    """Returns the ground's response of a vertex.
+
+    ``ground(x, v, height, restitution, friction, bounce_speed, h, held) -> (x, v, held, bounced)``.
 
     The ground is the plane z = height; ``held`` as in :func:`contact_response_func`.
     """
@@ -166,13 +171,14 @@ def ground_response_func(scalar):
         xo = x
         vo = v
         ho = held
+        bounced = False
         phi = x[2] - height
         if touches(phi, held):
             up = vec3(scalar(0.0), scalar(0.0), scalar(1.0))
-            xo, vo, ho = respond(x, v, up, phi, restitution, friction, bounce_speed, h, held)
+            xo, vo, ho, bounced = respond(x, v, up, phi, restitution, friction, bounce_speed, h, held)
             if phi < scalar(0.0):
                 xo = vec3(xo[0], xo[1], height)  # exactly on the plane, whatever the rounding
-        return xo, vo, ho
+        return xo, vo, ho, bounced
 
     return ground
 
@@ -260,7 +266,7 @@ def collider_distance_func(scalar):
 
 @functools.cache
 def static_contacts_func(scalar, storage):
-    """Returns ``static_contacts(x, v, colliders, bounce_speed, h, held) -> (x, v, held)``.
+    """Returns ``static_contacts(x, v, colliders, bounce_speed, h, held) -> (x, v, held, bounced)``.
 
     Every static collider in turn; ``held`` as in :func:`contact_response_func`.
 
@@ -280,6 +286,7 @@ def static_contacts_func(scalar, storage):
         xo = x
         vo = v
         ho = held
+        bounced = bool(False)
         for c in range(colliders.kind.shape[0]):
             # The world box, widened by what the substep pushed the vertex out
             # (a vertex held on a face may lie that far outside it, see touches).
@@ -293,8 +300,9 @@ def static_contacts_func(scalar, storage):
                     )  # fmt: skip
                     if touches(phi, ho):
                         mat = vec3(colliders.material[c])
-                        xo, vo, ho = respond(xo, vo, n, phi, mat[0], mat[1], bounce_speed, h, ho)
-        return xo, vo, ho
+                        xo, vo, ho, b = respond(xo, vo, n, phi, mat[0], mat[1], bounce_speed, h, ho)
+                        bounced = bounced or b
+        return xo, vo, ho, bounced
 
     return static_contacts
 
@@ -328,7 +336,8 @@ def store_above_func(scalar, storage):
 def static_response_func(scalar, storage, local: bool, ground: bool, colliders: bool):
     """Returns the ground and static-collider response of one vertex, and its store.
 
-    ``respond(x, v, origin, height, restitution, friction, colliders, bounce_speed, h, held) -> (x, v, held)``
+    ``respond(x, v, origin, height, restitution, friction, colliders, bounce_speed, h, held)
+    -> (x, v, held, bounced)``
     applies the ground (if ``ground``) and the static colliders (if
     ``colliders``) in world coordinates; ``held``: what the vertex's static
     contacts did earlier in the substep (:func:`contact_response_func`).
@@ -365,13 +374,15 @@ def static_response_func(scalar, storage, local: bool, ground: bool, colliders: 
         xo = xw
         vo = v
         ho = held
+        bounced = False
         if wp.static(ground):
-            xo, vo, ho = ground_response(xo, vo, height, restitution, friction, bounce_speed, h, ho)
+            xo, vo, ho, bounced = ground_response(xo, vo, height, restitution, friction, bounce_speed, h, ho)
         if wp.static(colliders):
-            xo, vo, ho = static_contacts(xo, vo, static_colliders, bounce_speed, h, ho)
+            xo, vo, ho, b = static_contacts(xo, vo, static_colliders, bounce_speed, h, ho)
+            bounced = bounced or b
         if wp.static(local):
-            return x + (xo - xw), vo, ho
-        return xo, vo, ho
+            return x + (xo - xw), vo, ho, bounced
+        return xo, vo, ho, bounced
 
     @wp.func
     def store(x: wp.array(dtype=svec3), i: int, xn: vec3, origin: vec3, height: scalar):

@@ -16,9 +16,10 @@ the whole object. ``Collisions.iterations`` times:
 1. the shape-matching kernel with ``StepFeatures.project``: in the first
    projection it first predicts each object's vertices (x_old = x,
    v = keep v + h g, x = x + h v, then the ground and static colliders, the
-   only place where they bounce; what of the new velocity the motion does
-   not explain, a bounce or the stop of a push-out that must not become a
-   velocity, is kept as ``v_extra``); then x += alpha_k (g(x) - x), with
+   only place where they bounce; what of a bounce's velocity the motion
+   does not explain is kept as ``v_extra``, and a contact that only stopped
+   the vertex keeps nothing: the velocity is the motion); then
+   x += alpha_k (g(x) - x), with
    alpha_k = 1 - (1 - alpha)^(1/iterations) so that the projections together
    restore as much as one substep of alpha, v = (x - x_old) / h + v_extra,
    and the ground and colliders again, without bounce;

@@ -81,8 +81,8 @@ class StepFeatures:
         project: the kernel is a projection of a collision substep
             (``kernels/project.py``): with ``predicting``, each object's vertices
             are first predicted (x_old = x, v = keep v + h g, x += h v, the
-            ground and colliders with their bounce, what of v the motion does
-            not explain kept in v_extra; the origin moves here, once per
+            ground and colliders with their bounce, what of a bounce's v the
+            motion does not explain kept in v_extra; the origin moves here, once per
             substep); then x += alpha (g(x) - x), v = (x - x_old)/h +
             v_extra, the ground and colliders without bounce (each static
             response holding what the substep's earlier ones held,
@@ -383,12 +383,13 @@ def step_kernel(scalar, features: StepFeatures):
         # (kernels/contact.py).
         xn = xi + h * vi
         held = vec2(scalar(0.0))
+        bounced = False
         if wp.static(f.ground or f.colliders):
-            xn, vi, held = static_response(
+            xn, vi, held, bounced = static_response(
                 xn, vi, org, ground_height, ground_restitution, ground_friction, colliders, bounce_speed, h,
                 held,
             )  # fmt: skip
-        return xn, vi, held
+        return xn, vi, held, bounced
 
     @wp.func
     def integrate(
@@ -426,13 +427,13 @@ def step_kernel(scalar, features: StepFeatures):
             vi = (xn - vec3(x_old[i])) / h + v_extra[i]
             if wp.static(f.ground or f.colliders):
                 # The substep's static contacts so far hold it (kernels/contact.py).
-                xn, vi, held = static_response(
+                xn, vi, held, _bounced = static_response(
                     xn, vi, org, ground_height, ground_restitution, ground_friction, colliders,
                     scalar(NO_BOUNCE), h, static_held[i],
                 )  # fmt: skip
                 static_held[i] = held
         else:
-            xn, vi, _held = advance(
+            xn, vi, _held, _bounced = advance(
                 xi, keep * vec3(v[i]) + ah * d + hg, h, org, ground_height, ground_restitution,
                 ground_friction, colliders, bounce_speed,
             )  # fmt: skip
@@ -544,14 +545,21 @@ def step_kernel(scalar, features: StepFeatures):
                             if wp.static(f.ground or f.colliders):
                                 static_held[i] = vec2(scalar(0.0))
                             continue
-                    xn, vi, held = advance(
+                    xn, vi, held, bounced = advance(
                         xi, keep * vec3(v[i]) + hg, h, org, ground_height, ground_restitution,
                         ground_friction, colliders, bounce_speed,
                     )  # fmt: skip
                     if wp.static(f.ground or f.colliders):
                         static_held[i] = held
                     store(x, i, xn, org, ground_height)
-                    v_extra[i] = vi - (vec3(x[i]) - xi) / h
+                    # A bounce is kept as v_extra (the motion does not show it); a
+                    # contact that only stopped the vertex adds nothing: the
+                    # substep's velocity is its motion. Kept, a stop's v_extra
+                    # (the approach it cancels) outlived the contact: a vertex the
+                    # fit lifted back off the ground left with it, 0.08 m/s up.
+                    v_extra[i] = vec3(scalar(0.0))
+                    if bounced:
+                        v_extra[i] = vi - (vec3(x[i]) - xi) / h
                     v[i] = st.vec3(vi)
 
         # Bounds and centroid of the updated positions (relative to the first

@@ -188,11 +188,11 @@ def _held_responses(first_z, second_z, second_v, friction=0.5, h=0.01):
     def twice(pos: wp.array(dtype=vec3), vel: wp.array(dtype=vec3), out: wp.array(dtype=vec3),
               held_out: wp.array(dtype=vec2), colliders: Colliders):  # fmt: skip
         zero = wp.float64(0.0)
-        x1, v1, held = respond(
+        x1, v1, held, _b1 = respond(
             pos[0], vel[0], vec3(zero), zero, zero, wp.float64(friction), colliders, wp.float64(1.0e30),
             wp.float64(h), vec2(zero),
         )  # fmt: skip
-        x2, v2, held2 = respond(
+        x2, v2, held2, _b2 = respond(
             pos[1], vel[1], vec3(zero), zero, zero, wp.float64(friction), colliders, wp.float64(1.0e30),
             wp.float64(h), held,
         )  # fmt: skip

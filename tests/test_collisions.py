@@ -94,13 +94,6 @@ def test_pile_stays_apart_at_every_frame():
     assert np.abs(x[:, :2]).max() < 3.0 + THICKNESS
 
 
-def _known(substeps: int, reason: str):
-    """A substep count at which a test is a strict xfail, with the measured figures as its reason."""
-    return pytest.param(
-        substeps, marks=pytest.mark.xfail(strict=True, reason=f"known: {reason}; issue 5 stays open for it")
-    )
-
-
 @pytest.mark.parametrize("substeps", [2, 16])
 def test_stack_of_boxes_comes_to_rest(substeps):
     box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
@@ -137,21 +130,25 @@ def test_pyramid_of_spheres_comes_to_rest(substeps):
         assert penetration_depths(x2[slices[a]], x2[slices[3]], ball.faces).max() <= THICKNESS
 
 
-@pytest.mark.parametrize(
-    "substeps",
-    [
-        _known(
-            2,
-            "the pile stays apart and inside its box, but it is not still: 6.1 mm in the third second "
-            "and vmax 0.055 m/s at its end (3.6-14.4 mm over 8 jitter seeds, shapematch rest)",
-        ),
-        16,
-    ],
-)
+@pytest.mark.parametrize("substeps", [2, 16])
 def test_pile_of_spheres_comes_to_rest(substeps):
     # 16 soft spheres in two and a half layers, dropped into a 1 m x 1 m box
-    # of four static walls on the ground.
+    # of four static walls on the ground. One drop of a chaotic pile: at 2
+    # substeps it rests since the friction anchors (2.8 mm in the third
+    # second, vmax 0.023 m/s; 6.1 mm and 0.055 m/s before), but not every
+    # drop does (below).
     _check_pile_at_rest(rest.sphere_pile(), substeps)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: at 2 substeps 4 of 8 drops of the pile rest in the third second "
+    "(2.5-15.2 mm, shapematch rest); issue 5 stays open for it",
+)
+def test_every_drop_of_the_pile_comes_to_rest_at_2_substeps():
+    # Seeds 1-8 of the pile above (jittered drop points), each within both limits.
+    for seed in range(1, 9):
+        _check_pile_at_rest(rest.sphere_pile(seed), 2)
 
 
 @pytest.mark.parametrize("substeps", [2, 16])
@@ -255,8 +252,8 @@ def test_contact_impulses_carry_a_resting_load(substeps):
     # tan 20 degrees). Over a substep the pairs' accumulated rigid-body
     # impulses must carry the box's weight: the normal ones its component
     # across the slope, the friction ones most of its pull down the slope,
-    # pointing up it, every one within Coulomb's cone. Measured: normal 0.96 /
-    # 1.03 of M g h cos 20 at 2 / 16 substeps, friction 0.85 / 0.71 of
+    # pointing up it, every one within Coulomb's cone. Measured: normal 0.95 /
+    # 1.03 of M g h cos 20 at 2 / 16 substeps, friction 0.82 / 0.71 of
     # M g h sin 20 (the vertices' own friction carries the rest).
     tilt = np.radians(20.0)
     model, _normal = _box_on_pinned_slab(tilt)
@@ -279,7 +276,12 @@ def test_contact_impulses_carry_a_resting_load(substeps):
     along = t[on_box].sum(0) - t[on_slab].sum(0)
     assert abs(across / (weight * np.cos(tilt)) - 1.0) < 0.1, across / (weight * np.cos(tilt))
     assert along @ uphill > 0.5 * weight * np.sin(tilt), (along @ uphill) / (weight * np.sin(tilt))
-    assert np.linalg.norm(along - (along @ uphill) * uphill) < 0.2 * np.linalg.norm(along)
+    # Up the slope, not across it; out of the slope's plane only by the tilt of
+    # the rims' two-sided normals (kernels/collide.py, TWO_SIDED). Measured: across
+    # 0.021 / 0.008 of the total at 2 / 16 substeps, out of the plane 0.199 / 0.040.
+    slab_normal = np.array([0.0, -np.sin(tilt), np.cos(tilt)])
+    assert abs(along[0]) < 0.1 * np.linalg.norm(along), along
+    assert abs(along @ slab_normal) < 0.25 * np.linalg.norm(along), along
     kept = partner >= 0
     assert np.all(np.linalg.norm(t[kept], axis=1) <= 0.8 * n[kept] * (1 + 1e-5) + 1e-12)
 
