@@ -108,8 +108,9 @@ def impulse_struct(compute):
     (object B, -1 for none); ``warm_normal``, ``warm_tangent`` and ``warm_partner``, the
     same at the end of the last substep (where a pair persists, its
     relaxation restarts from them); ``anchor``, where the pair stuck: the
-    contact point in B's rest frame (F_B⁻¹ (p - c_B)) when it last started
-    sticking, and ``anchor_partner`` (B, -1 for none; kept while the pair
+    contact point in B's rest frame when it last started sticking,
+    F_B⁻¹ (p - c_B - d_j) with d_j the nearest vertex's displacement from B's
+    fit, and ``anchor_partner`` (B, -1 for none; kept while the pair
     persists from substep to substep, see :func:`collide_kernel`). Per object,
     shape [O]: ``written`` (1 if
     any of its vertices' entries is set this substep) and ``warm`` (1 if any
@@ -232,8 +233,10 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
       actual surface as for phi; at most ``max_push_speed`` x h a pass, no
       velocity): each substep's slide is stopped only up to what the passes
       converge to, and what they leave adds up. Measured on the pile of 16
-      spheres at 2 substeps, seconds 9-10: its sphere-sphere contacts slid
-      0.6-0.7 mm a second (median), anchored 0.1. The normal correction is the push-out or, where larger,
+      spheres at 2 substeps, seconds 9-10, 6 drops: its sphere-sphere
+      contacts slid 0.59-1.25 mm a second (each drop's median; 0.68 over
+      the drops), anchored 0.13-1.05 (0.47). The normal correction is the
+      push-out or, where larger,
       the approach stopped (below) times h: at rest the gap is held at the
       thickness by stopping the approach, with next to no push-out, and a
       bound by the push-out alone let the contact slide (the stack of 5
