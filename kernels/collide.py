@@ -478,8 +478,8 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                             # B's actual surface near j, not its fitted one: j's
                             # displacement from its place under B's linear fit
                             # (see collide_kernel).
-                            fit_j = vec3(object_center[b]) + F * vec3(vertex_rest[j])
-                            phi = phi - wp.dot(vec3(x[j]) - fit_j, n)
+                            dent_j = vec3(x[j]) - (vec3(object_center[b]) + F * vec3(vertex_rest[j]))
+                            phi = phi - wp.dot(dent_j, n)
                             if glen > scalar(0.0) and phi < reach:
                                 wi = scalar(1.0) / scalar(vertex_mass[i])
                                 wj = scalar(1.0) / scalar(vertex_mass[j])
@@ -629,7 +629,6 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                         # as for phi): against the fitted point alone, the dents
                                         # going and coming every substep pulled i with them
                                         # (the pyramid at 2 substeps crept 8.9 mm, 1.0 with j's).
-                                        dent_j = vec3(x[j]) - fit_j
                                         off_t = vec3(scalar(0.0))
                                         anchored = impulses.anchor_partner[i] == b
                                         if anchored:
