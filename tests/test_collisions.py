@@ -94,15 +94,19 @@ def test_pile_stays_apart_at_every_frame():
     assert np.abs(x[:, :2]).max() < 3.0 + THICKNESS
 
 
+def _assert_still(x1, x2, v):
+    """At rest: no creeping (positions moved < 5 mm over the watched second), no jitter (< 0.05 m/s)."""
+    assert np.abs(x2 - x1).max() < rest.CREEP_LIMIT, np.abs(x2 - x1).max()
+    assert np.abs(v).max() < rest.SPEED_LIMIT, np.abs(v).max()
+
+
 @pytest.mark.parametrize("substeps", [2, 16])
 def test_stack_of_boxes_comes_to_rest(substeps):
     box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
     model = rest.box_stack()
     x1, x2, v, _ = rest.settle_and_watch(model, substeps)
     slices = _slices(model)
-    # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
-    assert np.abs(x2 - x1).max() < rest.CREEP_LIMIT, np.abs(x2 - x1).max()
-    assert np.abs(v).max() < rest.SPEED_LIMIT, np.abs(v).max()
+    _assert_still(x1, x2, v)
     # Still a stack: each box above the one below, none sunk into another.
     tops = [x2[s][:, 2].max() for s in slices]
     assert all(b > a + 0.3 for a, b in itertools.pairwise(tops)), tops
@@ -118,8 +122,7 @@ def test_pyramid_of_spheres_comes_to_rest(substeps):
     # crept 8.6 mm in the third second at 16 substeps, vmax 0.137 m/s.
     model = rest.sphere_pyramid()
     x1, x2, v, _ = rest.settle_and_watch(model, substeps)
-    assert np.abs(x2 - x1).max() < rest.CREEP_LIMIT, np.abs(x2 - x1).max()
-    assert np.abs(v).max() < rest.SPEED_LIMIT, np.abs(v).max()
+    _assert_still(x1, x2, v)
     # Still a pyramid: the top sphere on the three, none sunk into another.
     slices = _slices(model)
     ball = rest.ball_mesh()
@@ -172,9 +175,7 @@ def _check_pile_at_rest(model, substeps: int):
         assert penetration_depths(x2[slices[a]], x2[slices[b_]], ball.faces).max() <= THICKNESS
     assert x2[:, 2].min() > -THICKNESS
     assert np.abs(x2[:, :2]).max() < 0.5 + THICKNESS
-    # At rest: no creeping (positions move < 5 mm in the last second), no jitter.
-    assert np.abs(x2 - x1).max() < rest.CREEP_LIMIT, np.abs(x2 - x1).max()
-    assert np.abs(v).max() < rest.SPEED_LIMIT, np.abs(v).max()
+    _assert_still(x1, x2, v)
     return state
 
 
