@@ -15,15 +15,17 @@ so far and written each object's bounds and frame, see
    B's rest frame, p_r = F_B⁻¹ (p - c_B) (F_B: B's linear goal map this
    substep, its rotation with the fitted stretch), and looked up in the
    signed distance grid of B's rest mesh (``kernels/sdf.py``). Closer than
-   ``thickness`` (or inside), vertex i of A and the rest vertex j of B
-   nearest to the contact form a pair (found up to :data:`REACH` x
-   ``thickness``, where only the approach is stopped): both are pushed apart
+   ``thickness`` (or inside), vertex i of A and B's contact point (the
+   closest point of the rest face the grid names there, carried by that
+   face's three vertices j with its barycentric weights) form a pair (found
+   up to :data:`REACH` x ``thickness``, where only the approach is
+   stopped): i and the point are pushed apart
    along the pair normal (B's normal blended with A's own, see
    :func:`collide_kernel`; position form,
    with sticking friction on the substep's relative tangential displacement,
    no velocity from the push here), the two objects' approach is stopped between
    the objects as rigid bodies (an impulse through the contact point), and
-   the rest of the vertices' approach between the two vertices. Each pair's
+   the rest of the vertices' approach between i and the point. Each pair's
    corrections go to buffers of the launching thread, so CPU shards never
    write the same memory;
 3. :func:`apply_kernel`, one thread per object: its vertices' corrections are
@@ -42,9 +44,9 @@ changed, instead of finding the whole load again every substep from a
 Jacobi sweep that shares each correction among the objects' pairs.
 
 B's shape is taken as its rest shape under its linear fit, moved by the
-nearest rest vertex's own displacement from that fit: a lookup that costs
-the same whatever the penetration depth, exact where B deforms smoothly
-around the contact.
+contact point's own displacement from that fit (its face's vertices',
+weighted): a lookup that costs the same whatever the penetration depth,
+exact where B's faces stay flat around the contact.
 """
 
 import functools
@@ -52,7 +54,7 @@ import functools
 import warp as wp
 
 from .contact import NO_BOUNCE, collider_struct, static_response_func
-from .sdf import sdf_funcs
+from .sdf import sdf_funcs, triangle_weights_func
 from .types import types_for
 
 # Pairs are found up to REACH x thickness. Beyond the thickness nothing is
@@ -76,8 +78,13 @@ TWO_SIDED = 0.6
 # the pile at 16 substeps in the tenth second median 0.7 mm (2.2 with 1).
 PUSH_RELAXATION = 0.3
 # A pair sticks (its anchor holds) while its tangential impulse is inside this
-# share of Coulomb's cone: at the cone's edge it slides, and the anchor moves.
-STICK = 0.999
+# share of Coulomb's cone: near the cone's edge it slides, and the anchor moves.
+# At 0.999, a pair whose impulse hovered at the edge stuck and slid in turn; the
+# anchor it set while sliding was stale by the next pass (the shape match had
+# moved i), and the pull back to it shook i by 0.6 mm every substep (0.07 m/s).
+# Measured over 64 drops of each pile at 2 substeps (rest in the third second):
+# 0.999 65 of 128, 0.95 82, 0.9 79 (BENCHMARKS.md, "Rest stability").
+STICK = 0.95
 
 
 @functools.cache
@@ -109,7 +116,7 @@ def impulse_struct(compute):
     same at the end of the last substep (where a pair persists, its
     relaxation restarts from them); ``anchor``, where the pair stuck: the
     contact point in B's rest frame when it last started sticking,
-    F_B⁻¹ (p - c_B - d_j) with d_j the nearest vertex's displacement from B's
+    F_B⁻¹ (p - c_B - d) with d the contact point's displacement from B's
     fit, and ``anchor_partner`` (B, -1 for none; kept while the pair
     persists from substep to substep, see :func:`collide_kernel`). Per object,
     shape [O]: ``written`` (1 if
@@ -199,21 +206,37 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
     objects are not tested against each other.
 
     Two passes find the same pairs: the ``counting`` one (once per substep)
-    counts each vertex's and each object's pairs; the other (once per
-    relaxation iteration) writes each pair's corrections, scaled by
-    1 / max(n_i, n_j) on both of its vertices and 1 / max(n_A, n_B) on both
+    counts each vertex's and each object's pairs (a face vertex j counts its
+    weight in the pair); the other (once per relaxation iteration) writes
+    each pair's corrections, scaled by 1 / max(n_i, n_j) (n_j the largest of
+    the face's three) on all of its vertices and 1 / max(n_A, n_B) on both
     objects, so that every velocity change stays equal and opposite
     (momentum is kept exactly) and none is applied many times over.
 
-    A pair (vertex i of A, nearest rest vertex j of B) is active while i is
-    closer than ``thickness`` to B's surface. That surface is B's actual one
-    near j: the grid gives the distance to B's rest surface under its linear
-    fit, less j's displacement from its place under that fit along the
-    normal. Measured on the stack of 5 boxes at 16 substeps: against the fitted
-    surface, both faces of a contact were dented a thickness deep (each object
-    kept out of the other's undented shape), the next fit undid the dents at
-    ~1 m/s into the contact every substep, and the stack kept vmax 0.040 m/s
-    and crept 1.5 mm a second; against the actual surface, 0.010 m/s and 0.3 mm.
+    A pair (vertex i of A, B's contact point) is active while i is closer
+    than ``thickness`` to B's surface. The point is the closest point to
+    F_B⁻¹ (p - c_B) of the rest face closest to the grid node there
+    (``grid_face``), as weights w_k on that face's vertices j_k: it moves as
+    w_k x_jk, and a correction on it is shared out as w_k / m_k over
+    Σ w_k² / m_k (the inverse mass of the point), so i and the point move
+    apart by exactly the correction. Measured on the pile of 16 spheres at 2
+    substeps: with B's nearest vertex alone for the point, a vertex of one
+    sphere resting on the middle of a face of another (weight 0.37 on the
+    nearest of its corners, 51 mm from it) pushed that corner in by half the
+    correction, and the corner's dent counted as the face's: the pair read
+    as open the next pass, the fit undid the dent, and the corner cycled
+    1.2 mm in and out every substep (0.185 m/s, for seconds). Over 64 drops
+    of each pile (rest in the third second): 56 of 128 on the nearest
+    vertex, 65 on the face (82 with :data:`STICK` 0.95).
+
+    B's surface is its actual one at the point: the grid gives the distance to
+    B's rest surface under its linear fit, less the point's displacement from
+    its place under that fit along the normal. Measured on the stack of 5
+    boxes at 16 substeps: against the fitted surface, both faces of a contact
+    were dented a thickness deep (each object kept out of the other's undented
+    shape), the next fit undid the dents at ~1 m/s into the contact every
+    substep, and the stack kept vmax 0.040 m/s and crept 1.5 mm a second;
+    against the actual surface, 0.010 m/s and 0.3 mm.
 
     - normal: B's normal at i blended with the opposite of A's own rest
       normal at i (weight :data:`TWO_SIDED`). Where a rim meets a rim (a
@@ -221,10 +244,10 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
       past each other; A's own normal at its rim points the other way
       sideways, and the blend points up. Where the surfaces are smooth the
       two agree;
-    - position (``dx``, vertex level, split by the vertices' inverse masses):
-      the gap is opened :data:`PUSH_RELAXATION` of the way back to
+    - position (``dx``, vertex level, split between i and the point by their
+      inverse masses): the gap is opened :data:`PUSH_RELAXATION` of the way back to
       ``thickness`` along the normal, and the
-      relative tangential displacement of the substep, h (v_i - v_j)_t, is
+      relative tangential displacement of the substep, h (v_i - v_point)_t, is
       removed while it is within ``friction`` x the normal correction
       (sticking, so a resting stack does not creep), else reduced by that
       much (sliding). While the pair's rigid-body friction impulse (below)
@@ -301,6 +324,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
     scalar = compute
     vec3, mat33 = t.vec3, t.mat33
     sample = sdf_funcs(scalar)
+    triangle_weights = triangle_weights_func(scalar)
     pair_count = pair_count_func(compute, shards)
     Impulses = impulse_struct(compute)
 
@@ -372,7 +396,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
         grid_dims: wp.array(dtype=wp.vec3i),
         grid_offset: wp.array(dtype=wp.int32),
         grid_distance: wp.array(dtype=wp.float32),
-        grid_nearest: wp.array(dtype=wp.int32),
+        grid_face: wp.array(dtype=wp.vec3i),
         object_inv_mass: wp.array(dtype=scalar),
         vertex_mass: wp.array(dtype=st.scalar),
         vertex_pinned: wp.array(dtype=wp.uint8),
@@ -474,30 +498,65 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                             if glen > scalar(0.0):
                                 phi = phi * wp.length(grad) / glen
                             n = gw / wp.max(glen, scalar(1.0e-30))
-                            j = b0 + grid_nearest[node]
-                            # B's actual surface near j, not its fitted one: j's
-                            # displacement from its place under B's linear fit
-                            # (see collide_kernel).
-                            dent_j = vec3(x[j]) - (vec3(object_center[b]) + F * vec3(vertex_rest[j]))
-                            phi = phi - wp.dot(dent_j, n)
-                            if glen > scalar(0.0) and phi < reach:
+                            # B's contact point: the closest point of the rest face
+                            # closest to the grid node, weights bw (barycentric) on its
+                            # vertices j0, j1, j2.
+                            j0 = int(b0)
+                            j1 = int(b0)
+                            j2 = int(b0)
+                            bw = vec3(scalar(0.0))
+                            dent_j = vec3(scalar(0.0))
+                            if glen > scalar(0.0) and node >= 0:
+                                tri = grid_face[node]
+                                j0 = b0 + tri[0]
+                                j1 = b0 + tri[1]
+                                j2 = b0 + tri[2]
+                                bw = triangle_weights(
+                                    F_inv * (p - c), vec3(vertex_rest[j0]), vec3(vertex_rest[j1]),
+                                    vec3(vertex_rest[j2]),
+                                )  # fmt: skip
+                                # B's actual surface there, not its fitted one: the
+                                # point's displacement from its place under B's linear
+                                # fit, from its face's vertices (see collide_kernel).
+                                cb = vec3(object_center[b])
+                                dent_j = (
+                                    bw[0] * (vec3(x[j0]) - (cb + F * vec3(vertex_rest[j0])))
+                                    + bw[1] * (vec3(x[j1]) - (cb + F * vec3(vertex_rest[j1])))
+                                    + bw[2] * (vec3(x[j2]) - (cb + F * vec3(vertex_rest[j2])))
+                                )
+                                phi = phi - wp.dot(dent_j, n)
+                            else:
+                                phi = scalar(1.0e30)
+                            if phi < reach:
                                 wi = scalar(1.0) / scalar(vertex_mass[i])
-                                wj = scalar(1.0) / scalar(vertex_mass[j])
+                                wj = vec3(
+                                    scalar(1.0) / scalar(vertex_mass[j0]),
+                                    scalar(1.0) / scalar(vertex_mass[j1]),
+                                    scalar(1.0) / scalar(vertex_mass[j2]),
+                                )
                                 if wp.static(pins):
                                     if vertex_pinned[i] != wp.uint8(0):
                                         wi = scalar(0.0)
-                                    if vertex_pinned[j] != wp.uint8(0):
-                                        wj = scalar(0.0)
+                                    if vertex_pinned[j0] != wp.uint8(0):
+                                        wj[0] = scalar(0.0)
+                                    if vertex_pinned[j1] != wp.uint8(0):
+                                        wj[1] = scalar(0.0)
+                                    if vertex_pinned[j2] != wp.uint8(0):
+                                        wj[2] = scalar(0.0)
                                 if wp.static(sleep):
                                     if a_asleep:
                                         wi = scalar(0.0)
                                     if b_asleep:
-                                        wj = scalar(0.0)
-                                wsum = wi + wj
+                                        wj = vec3(scalar(0.0))
+                                # The pair's inverse mass along its normal: i's and the
+                                # contact point's (w_k² / m_k summed over the face).
+                                wsum = wi + wp.dot(wp.cw_mul(bw, bw), wj)
                                 if wp.static(counting):
                                     if wsum > scalar(0.0):
                                         wp.atomic_add(count, shard, i, scalar(1.0))
-                                        wp.atomic_add(count, shard, j, scalar(1.0))
+                                        wp.atomic_add(count, shard, j0, bw[0])
+                                        wp.atomic_add(count, shard, j1, bw[1])
+                                        wp.atomic_add(count, shard, j2, bw[2])
                                         wp.atomic_add(object_count, shard, a, scalar(1.0))
                                         wp.atomic_add(object_count, shard, b, scalar(1.0))
                                     wsum = scalar(0.0)
@@ -519,10 +578,12 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                             if lm > scalar(1.0e-6):
                                                 n = m2 / lm
                                     ni = pair_count(count, i)
-                                    nj = pair_count(count, j)
+                                    nj = wp.max(pair_count(count, j0), pair_count(count, j1))
+                                    nj = wp.max(nj, pair_count(count, j2))
                                     share = scalar(1.0) / wp.max(scalar(1.0), wp.max(ni, nj))
                                     wi = share * wi / wsum
-                                    wj = share * wj / wsum
+                                    # The face vertices' shares of the point's correction.
+                                    wj = (share / wsum) * wp.cw_mul(bw, wj)
                                     # Beyond the thickness (up to the reach), no push:
                                     # only the approach that would cross the thickness
                                     # within this substep is stopped. A pass pushes out
@@ -536,7 +597,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                     # Velocity: the approach of the objects' rigid motions
                                     # at the contact point is stopped between the objects
                                     # (first), what is left of the vertices' approach
-                                    # between the two vertices (all of it, or beyond the
+                                    # between i and the point (all of it, or beyond the
                                     # thickness all that would cross it).
                                     ra = vec3(x[i]) - object_com[a]
                                     rb = p - object_com[b]
@@ -604,7 +665,9 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                         wp.atomic_add(object_dw, shard, b, -(Ib * wp.cross(rb, J)))
                                     if warm != 0:
                                         continue  # the restart moves the objects only
-                                    vrel = vec3(v[i]) - vec3(v[j])
+                                    vrel = vec3(v[i]) - (
+                                        bw[0] * vec3(v[j0]) + bw[1] * vec3(v[j1]) + bw[2] * vec3(v[j2])
+                                    )
                                     vn = wp.dot(vrel, n)
                                     Vn_stop = wp.min(scalar(0.0), Vn + gap)
                                     vn_own = vn - Vn_stop
@@ -625,10 +688,11 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                         # of B where the pair stuck, not only against this
                                         # substep's slide.
                                         # B's point is its rest point under B's fit, moved by
-                                        # j's own displacement from the fit (B's actual surface,
-                                        # as for phi): against the fitted point alone, the dents
-                                        # going and coming every substep pulled i with them
-                                        # (the pyramid at 2 substeps crept 8.9 mm, 1.0 with j's).
+                                        # the contact point's own displacement from the fit (B's
+                                        # actual surface, as for phi): against the fitted point
+                                        # alone, the dents going and coming every substep pulled
+                                        # i with them (the pyramid at 2 substeps crept 8.9 mm,
+                                        # 1.0 with the nearest vertex's displacement).
                                         off_t = vec3(scalar(0.0))
                                         anchored = impulses.anchor_partner[i] == b
                                         if anchored:
@@ -648,9 +712,13 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                     # are (the anchor's pull and the push-out write none).
                                     dvel = slide / h + dvn * n
                                     wp.atomic_add(dx, shard, i, wi * corr)
-                                    wp.atomic_add(dx, shard, j, -wj * corr)
                                     wp.atomic_add(dv, shard, i, wi * dvel)
-                                    wp.atomic_add(dv, shard, j, -wj * dvel)
+                                    wp.atomic_add(dx, shard, j0, -wj[0] * corr)
+                                    wp.atomic_add(dv, shard, j0, -wj[0] * dvel)
+                                    wp.atomic_add(dx, shard, j1, -wj[1] * corr)
+                                    wp.atomic_add(dv, shard, j1, -wj[1] * dvel)
+                                    wp.atomic_add(dx, shard, j2, -wj[2] * corr)
+                                    wp.atomic_add(dv, shard, j2, -wj[2] * dvel)
 
     return collide_objects
 

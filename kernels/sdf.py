@@ -24,8 +24,6 @@ FAR = 1.0e30
 @wp.kernel(enable_backward=False, module="unique")
 def sdf_build_kernel(
     mesh: wp.uint64,
-    vertex_bvh: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
     indices: wp.array(dtype=wp.int32),
     origin: wp.vec3,
     cell: float,
@@ -34,14 +32,12 @@ def sdf_build_kernel(
     max_dist: float,
     first: int,
     distance: wp.array(dtype=wp.float32),
-    nearest: wp.array(dtype=wp.int32),
+    face: wp.array(dtype=wp.vec3i),
 ):
-    """Fills node ``tid`` of a grid: signed distance to the mesh and its nearest vertex.
+    """Fills node ``tid`` of a grid: signed distance to the mesh and the vertices of its closest face.
 
     Args:
         mesh: ``wp.Mesh`` id of the surface, built with ``support_winding_number=True``.
-        vertex_bvh: ``wp.Bvh`` id of zero-size boxes, one per mesh vertex (same order).
-        points: mesh vertices [m], in the frame of ``origin``.
         indices: triangle vertex indices, 3 per face.
         origin: position of node (0, 0, 0) [m].
         cell: node spacing [m].
@@ -50,7 +46,7 @@ def sdf_build_kernel(
         max_dist: search radius of the closest-point query [m]; larger than the grid diagonal.
         first: flat index of this launch's first node (CPU launches are split into chunks).
         distance: out, signed distance per node [m], negative inside; ``FAR`` if no face was found.
-        nearest: out, index of the vertex nearest to each node; -1 if no face was found.
+        face: out, the three vertex indices of the face closest to each node; -1s if none was found.
     """
     tid = first + wp.tid()
     i = tid % nx
@@ -59,7 +55,7 @@ def sdf_build_kernel(
     p = origin + cell * wp.vec3(float(i), float(j), float(k))
 
     d = float(FAR)
-    best = -1
+    closest = wp.vec3i(-1, -1, -1)
     # The winding number classifies inside/outside from the whole surface, so
     # a node is signed correctly even where the nearest feature is an edge or
     # vertex of a thin or badly shaped part, and it degrades gracefully on a
@@ -69,31 +65,63 @@ def sdf_build_kernel(
         d = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
         if q.sign < 0.0:
             d = -d
-        # A corner of the closest face is a candidate for the nearest vertex,
-        # and its distance bounds the search: any nearer vertex lies in that
-        # sphere. Usually a few vertices; all of them only for nodes close to
-        # the centre of a round body.
-        best_d2 = float(FAR)
-        for c in range(3):
-            vi = indices[3 * q.face + c]
-            d2 = wp.length_sq(p - points[vi])
-            if d2 < best_d2:
-                best_d2 = d2
-                best = vi
-        # Widened a little so that float32 round-off in the box test cannot
-        # drop a vertex that is nearer by more than a tie.
-        radius = wp.sqrt(best_d2) * 1.0001 + 1.0e-12
-        query = wp.bvh_query_sphere(vertex_bvh, p, radius)
-        # wp.int32(...), not a bare literal: a literal is a constant in Warp, and the
-        # query writes the index into this variable.
-        item = wp.int32(0)
-        while wp.bvh_query_next(query, item):
-            d2 = wp.length_sq(p - points[item])
-            if d2 < best_d2:
-                best_d2 = d2
-                best = item
+        closest = wp.vec3i(indices[3 * q.face], indices[3 * q.face + 1], indices[3 * q.face + 2])
     distance[tid] = d
-    nearest[tid] = best
+    face[tid] = closest
+
+
+@functools.cache
+def triangle_weights_func(scalar):
+    """Returns ``triangle_weights(p, a, b, c) -> vec3``, the closest point of triangle abc to p.
+
+    The point as barycentric weights of a, b and c: they are >= 0 and sum to
+    1 (a point beyond an edge or a corner gets the edge's or the corner's).
+    Ericson's Voronoi-region tests (Real-Time Collision Detection, 5.1.5).
+    """
+    vec3 = types_for(scalar).vec3
+    zero = scalar(0.0)
+    one = scalar(1.0)
+
+    @wp.func
+    def triangle_weights(p: vec3, a: vec3, b: vec3, c: vec3):
+        # Voronoi regions of the corners, then of the edges, else the face.
+        ab = b - a
+        ac = c - a
+        ap = p - a
+        d1 = wp.dot(ab, ap)
+        d2 = wp.dot(ac, ap)
+        bp = p - b
+        d3 = wp.dot(ab, bp)
+        d4 = wp.dot(ac, bp)
+        cp = p - c
+        d5 = wp.dot(ab, cp)
+        d6 = wp.dot(ac, cp)
+        vc = d1 * d4 - d3 * d2
+        vb = d5 * d2 - d1 * d6
+        va = d3 * d6 - d5 * d4
+        w = vec3(one, zero, zero)
+        if d1 <= zero and d2 <= zero:
+            w = vec3(one, zero, zero)
+        elif d3 >= zero and d4 <= d3:
+            w = vec3(zero, one, zero)
+        elif d6 >= zero and d5 <= d6:
+            w = vec3(zero, zero, one)
+        elif vc <= zero and d1 >= zero and d3 <= zero:
+            s = d1 / (d1 - d3)
+            w = vec3(one - s, s, zero)
+        elif vb <= zero and d2 >= zero and d6 <= zero:
+            s = d2 / (d2 - d6)
+            w = vec3(one - s, zero, s)
+        elif va <= zero and (d4 - d3) >= zero and (d5 - d6) >= zero:
+            s = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+            w = vec3(zero, one - s, s)
+        else:
+            den = va + vb + vc
+            if den > zero:
+                w = vec3(va / den, vb / den, vc / den)
+        return w
+
+    return triangle_weights
 
 
 @functools.cache

@@ -792,7 +792,7 @@ class ModelBuilder:
             "grid_dims": wp.array(packed.dims, dtype=wp.vec3i, device=device),
             "grid_offset": wp.array(packed.offset, dtype=wp.int32, device=device),
             "grid_distance": wp.array(packed.distance, dtype=wp.float32, device=device),
-            "grid_nearest": wp.array(packed.nearest, dtype=wp.int32, device=device),
+            "grid_face": wp.array(packed.face, dtype=wp.vec3i, device=device),
         }
 
     def _collider_arrays(self, scalar, device):

@@ -153,7 +153,7 @@ class Model:
     Object-object contact (``collisions`` set, else None): ``object_grid``
     [O] (the signed distance grid of each object's rest mesh, in rest
     offsets q), and the packed grids ``grid_origin`` [m], ``grid_cell`` [m],
-    ``grid_dims``, ``grid_offset``, ``grid_distance`` [m] and ``grid_nearest``
+    ``grid_dims``, ``grid_offset``, ``grid_distance`` [m] and ``grid_face``
     (see ``shapematch_warp.sdf.PackedGrids``).
 
     Host data:
@@ -216,7 +216,7 @@ class Model:
     grid_dims: wp.array | None = None
     grid_offset: wp.array | None = None
     grid_distance: wp.array | None = None
-    grid_nearest: wp.array | None = None
+    grid_face: wp.array | None = None
     sleep: Sleep | None = None
 
     @property

@@ -12,8 +12,9 @@ Cases (SI units; collisions with thickness 10 mm, restitution 0):
 - ``stack``: 5 soft boxes (0.4 m, linear, k 3e4, friction 0.8) on the ground;
 - ``pile``: 16 soft spheres (42-vertex icospheres of radius 0.15 m,
   quadratic, k 3e4, friction 0.6) dropped pole down in two and a half
-  layers into a 1 m x 1 m box of four static walls; seed 1 is the tests'
-  drop; ``pile_turned``: the same, each sphere turned at random;
+  layers into a 1 m x 1 m box of four static walls; ``pile_turned``: the
+  same, each sphere turned at random (seed 1 is the rest test's drop; the
+  sleep tests drop ``pile`` seed 1);
 - ``pyramid``: 4 such spheres, 3 free on the ground in a triangle, each set
   on a face (on its pole vertex, as ``make_primitive`` makes it, a lone
   sphere tips), and one on top. Rigid perfect spheres stand still if

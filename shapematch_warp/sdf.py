@@ -3,8 +3,8 @@
 Object-object contact works in each object's rest frame: a vertex of object A
 near object B is mapped into B's rest coordinates by B's current
 shape-matching transform and looked up in a grid precomputed here from B's
-rest mesh. :func:`build_sdf` samples the signed distance and the nearest rest
-vertex at the nodes of a regular grid; :func:`pack_grids` concatenates the
+rest mesh. :func:`build_sdf` samples the signed distance and the closest rest
+face at the nodes of a regular grid; :func:`pack_grids` concatenates the
 grids of many objects for one kernel; :func:`sdf_funcs` gives the Warp
 function that interpolates a (packed) grid inside a kernel.
 
@@ -40,7 +40,7 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class SdfGrid:
-    """Signed distance to a closed rest mesh on a regular grid, with the nearest rest vertex per node.
+    """Signed distance to a closed rest mesh on a regular grid, with the closest rest face per node.
 
     The constructor copies its inputs into fresh read-only arrays of the
     documented dtypes and checks their shapes.
@@ -51,15 +51,15 @@ class SdfGrid:
         dims: (nx, ny, nz) node counts, each >= 2.
         distance: float32 array [nx*ny*nz], index ``i + nx*(j + ny*k)``: signed
             distance from the node to the surface [m], negative inside.
-        nearest: int32 array [nx*ny*nz], same index: the mesh vertex nearest to
-            the node (ties: any one of them).
+        face: int32 array [nx*ny*nz, 3], same index: the three vertex indices
+            of the mesh face closest to the node (ties: any one of them).
     """
 
     origin: np.ndarray
     cell: float
     dims: tuple[int, int, int]
     distance: np.ndarray
-    nearest: np.ndarray
+    face: np.ndarray
 
     def __post_init__(self) -> None:
         origin = np.array(self.origin, dtype=np.float64).reshape(3)
@@ -71,18 +71,18 @@ class SdfGrid:
             raise ValueError(f"SdfGrid cell must be a positive finite length [m], got {self.cell!r}")
         n = dims[0] * dims[1] * dims[2]
         distance = np.array(self.distance, dtype=np.float32).reshape(-1)
-        nearest = np.array(self.nearest, dtype=np.int32).reshape(-1)
-        if distance.size != n or nearest.size != n:
+        face = np.array(self.face, dtype=np.int32).reshape(-1, 3)
+        if distance.size != n or face.shape[0] != n:
             raise ValueError(
-                f"SdfGrid with dims {dims} needs {n} distances and nearest vertices, "
-                f"got {distance.size} and {nearest.size}"
+                f"SdfGrid with dims {dims} needs {n} distances and closest faces, "
+                f"got {distance.size} and {face.shape[0]}"
             )
         # Frozen dataclass: the one place the fields are set.
         object.__setattr__(self, "origin", _read_only(origin))
         object.__setattr__(self, "cell", cell)
         object.__setattr__(self, "dims", dims)
         object.__setattr__(self, "distance", _read_only(distance))
-        object.__setattr__(self, "nearest", _read_only(nearest))
+        object.__setattr__(self, "face", _read_only(face))
 
     @property
     def n_nodes(self) -> int:
@@ -150,7 +150,7 @@ def build_sdf(
     margin: float | None = None,
     device: str = "cpu",
 ) -> SdfGrid:
-    """Samples the signed distance to a rest mesh, and its nearest vertex, on a regular grid.
+    """Samples the signed distance to a rest mesh, and its closest face, on a regular grid.
 
     The grid covers the mesh bounding box plus ``margin`` on every side (see
     :func:`grid_layout`). Per node, on the Warp ``device``:
@@ -162,9 +162,9 @@ def build_sdf(
       holes or cracks the winding number still varies smoothly and gives a
       usable inside/outside away from the gaps; an open sheet has no inside
       and gets an arbitrary sign near its rim.
-    - nearest vertex: the nearest corner of the closest face gives a distance
-      bound, and a sphere query of that radius on a ``wp.Bvh`` of the vertices
-      finds the exact nearest one among the few inside it.
+    - closest face: the face of that closest point (its three vertex
+      indices), so that a contact at a point near the node can be shared
+      among the face's vertices by the point's barycentric weights.
 
     Computed in float32 (what ``wp.Mesh`` holds) about the bounding-box centre,
     so a mesh far from the origin loses no precision.
@@ -219,15 +219,11 @@ def build_sdf(
         points = wp.array((v - center).astype(np.float32), dtype=wp.vec3)
         indices = wp.array(f.astype(np.int32).reshape(-1), dtype=wp.int32)
         mesh = wp.Mesh(points=points, indices=indices, support_winding_number=True)
-        # Zero-size boxes: the sphere query's exact box test becomes a point test.
-        vertex_bvh = wp.Bvh(points, points)
         distance = wp.empty(n_nodes, dtype=wp.float32)
-        nearest = wp.empty(n_nodes, dtype=wp.int32)
+        face = wp.empty(n_nodes, dtype=wp.vec3i)
         diagonal = cell * float(np.linalg.norm(np.array(dims) - 1.0))
         inputs = [
             mesh.id,
-            vertex_bvh.id,
-            points,
             indices,
             wp.vec3(*(origin - center)),
             cell,
@@ -245,7 +241,7 @@ def build_sdf(
                 sdf_build_kernel,
                 dim=count,
                 inputs=[*inputs, first],
-                outputs=[distance, nearest],
+                outputs=[distance, face],
                 record_cmd=True,
             )
             for first, count in chunks
@@ -259,11 +255,11 @@ def build_sdf(
         else:
             launches[0].launch()
         distance_np = distance.numpy()
-        nearest_np = nearest.numpy()
-    if np.any(nearest_np < 0):
+        face_np = face.numpy()
+    if np.any(face_np < 0):
         # Only if every face is degenerate (Warp's query skips those).
         raise ValueError("no closest face found: the mesh has only degenerate triangles")
-    return SdfGrid(origin, cell, dims, distance_np, nearest_np)
+    return SdfGrid(origin, cell, dims, distance_np, face_np)
 
 
 @dataclass(frozen=True, eq=False)
@@ -271,9 +267,9 @@ class PackedGrids:
     """Several :class:`SdfGrid` concatenated into flat arrays for one kernel.
 
     Grid g owns the flat entries ``offset[g] : offset[g] + count[g]`` of
-    ``distance`` and ``nearest``; within them, node (i, j, k) is at
+    ``distance`` and ``face``; within them, node (i, j, k) is at
     ``offset[g] + i + nx*(j + ny*k)`` with ``(nx, ny, nz) = dims[g]``. The
-    ``nearest`` entries are vertex indices local to each grid's mesh: add the
+    ``face`` entries are vertex indices local to each grid's mesh: add the
     object's first particle index to address a model's particles. Arrays are
     numpy, read-only; the solver makes the ``wp.array`` s (``origin`` as vec3,
     ``dims`` as ``wp.vec3i``).
@@ -285,7 +281,7 @@ class PackedGrids:
         offset: (G,) int32 flat index of each grid's node (0, 0, 0).
         count: (G,) int32 nodes per grid, nx*ny*nz.
         distance: (N,) float32 signed distances of all grids [m], N = sum(count).
-        nearest: (N,) int32 nearest mesh vertex of all grids' nodes.
+        face: (N, 3) int32 vertices of the closest mesh face of all grids' nodes.
     """
 
     origin: np.ndarray
@@ -294,7 +290,7 @@ class PackedGrids:
     offset: np.ndarray
     count: np.ndarray
     distance: np.ndarray
-    nearest: np.ndarray
+    face: np.ndarray
 
     @property
     def n_grids(self) -> int:
@@ -328,5 +324,5 @@ def pack_grids(grids: Sequence[SdfGrid]) -> PackedGrids:
         distance=_read_only(
             np.concatenate([g.distance for g in grids]) if grids else np.zeros(0, np.float32)
         ),
-        nearest=_read_only(np.concatenate([g.nearest for g in grids]) if grids else np.zeros(0, np.int32)),
+        face=_read_only(np.concatenate([g.face for g in grids]) if grids else np.zeros((0, 3), np.int32)),
     )

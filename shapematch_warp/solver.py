@@ -417,7 +417,7 @@ class Solver:
                 for k, (first, count) in enumerate(self.shards):
                     inputs = [
                         m.object_vertex_start, m.object_grid, m.grid_origin, m.grid_cell, m.grid_dims,
-                        m.grid_offset, m.grid_distance, m.grid_nearest, self._object_inv_mass, m.vertex_mass,
+                        m.grid_offset, m.grid_distance, m.grid_face, self._object_inv_mass, m.vertex_mass,
                         m.vertex_pinned, m.vertex_rest,
                         s(c.thickness), s(c.restitution), s(c.friction), s(c.max_push_speed),
                         first, s(self.dt), s(self.bounce_speed), bounce, self._bvh.id,

@@ -135,18 +135,21 @@ def test_pyramid_of_spheres_comes_to_rest(substeps):
 
 @pytest.mark.parametrize("substeps", [2, 16])
 def test_pile_of_spheres_comes_to_rest(substeps):
-    # 16 soft spheres in two and a half layers, dropped into a 1 m x 1 m box
-    # of four static walls on the ground. One drop of a chaotic pile: at 2
-    # substeps it rests since the friction anchors (2.8 mm in the third
-    # second, vmax 0.023 m/s; 6.1 mm and 0.055 m/s before), but not every
-    # drop does (below).
-    _check_pile_at_rest(rest.sphere_pile(), substeps)
+    # 16 soft spheres in two and a half layers, each turned at random, dropped
+    # into a 1 m x 1 m box of four static walls on the ground. One drop of a
+    # chaotic pile (seed 1): 2.2 / 0.8 mm in the third second at 2 / 16
+    # substeps, vmax 0.006 / 0.001 m/s. Not every drop rests (below).
+    # Turned, not pole down: a sphere dropped on its pole vertex is balanced
+    # on a point and tips onto a face when rounding sets it off. Pole down,
+    # seed 1 at 16 substeps has a bottom sphere tip in the third second (a
+    # 15° turn, 52.9 mm), which is that balance, not contact creep.
+    _check_pile_at_rest(rest.sphere_pile(turned=True), substeps)
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known: at 2 substeps 4 of 8 drops of the pile rest in the third second "
-    "(2.5-15.2 mm, shapematch rest); issue 5 stays open for it",
+    reason="known: at 2 substeps 6 of 8 drops of the pile rest in the third second "
+    "(1.7-14.2 mm, shapematch rest); issue 5 stays open for it",
 )
 def test_every_drop_of_the_pile_comes_to_rest_at_2_substeps():
     # Seeds 1-8 of the pile above (jittered drop points), each within both limits.
@@ -254,7 +257,7 @@ def test_contact_impulses_carry_a_resting_load(substeps):
     # impulses must carry the box's weight: the normal ones its component
     # across the slope, the friction ones most of its pull down the slope,
     # pointing up it, every one within Coulomb's cone. Measured: normal 0.95 /
-    # 1.03 of M g h cos 20 at 2 / 16 substeps, friction 0.82 / 0.71 of
+    # 1.01 of M g h cos 20 at 2 / 16 substeps, friction 0.86 / 0.79 of
     # M g h sin 20 (the vertices' own friction carries the rest).
     tilt = np.radians(20.0)
     model, _normal = _box_on_pinned_slab(tilt)
@@ -279,7 +282,7 @@ def test_contact_impulses_carry_a_resting_load(substeps):
     assert along @ uphill > 0.5 * weight * np.sin(tilt), (along @ uphill) / (weight * np.sin(tilt))
     # Up the slope, not across it; out of the slope's plane only by the tilt of
     # the rims' two-sided normals (kernels/collide.py, TWO_SIDED). Measured: across
-    # 0.021 / 0.008 of the total at 2 / 16 substeps, out of the plane 0.199 / 0.040.
+    # 0.001 / 0.034 of the total at 2 / 16 substeps, out of the plane 0.187 / 0.010.
     slab_normal = np.array([0.0, -np.sin(tilt), np.cos(tilt)])
     assert abs(along[0]) < 0.1 * np.linalg.norm(along), along
     assert abs(along @ slab_normal) < 0.25 * np.linalg.norm(along), along

@@ -13,6 +13,7 @@ import pytest
 import trimesh
 import warp as wp
 
+from shapematch_warp.kernels.sdf import triangle_weights_func
 from shapematch_warp.kernels.types import types_for
 from shapematch_warp.meshes import make_primitive
 from shapematch_warp.sdf import FAR, PackedGrids, SdfGrid, build_sdf, grid_layout, pack_grids, sdf_funcs
@@ -143,7 +144,8 @@ def test_default_margin_is_ten_percent_of_largest_extent(sphere):
     assert np.allclose(grid.origin, -0.6)
     assert np.allclose(grid.upper, 0.6)
     assert grid.dims == (32, 32, 32)
-    assert grid.distance.dtype == np.float32 and grid.nearest.dtype == np.int32
+    assert grid.distance.dtype == np.float32 and grid.face.dtype == np.int32
+    assert grid.face.shape == (grid.n_nodes, 3)
     assert not grid.distance.flags.writeable
 
 
@@ -343,23 +345,90 @@ def test_mesh_with_a_hole_keeps_its_sign_away_from_the_hole(sphere):
 
 
 # ---------------------------------------------------------------------------
-# Nearest vertex
+# Closest face, and the barycentric weights of its closest point
+
+
+def closest_on_triangles(p, a, b, c):
+    """Closest points of triangles (a, b, c) to points p, all (n, 3), by brute force.
+
+    The projection onto the triangle's plane where it falls inside, else the
+    nearest of the three edges' closest points: a different construction
+    from the kernel's Voronoi regions.
+    """
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    q = p - ((p - a) * n).sum(1)[:, None] * n
+    inside = np.ones(len(p), bool)
+    for u, w in ((a, b), (b, c), (c, a)):
+        inside &= (np.cross(w - u, q - u) * n).sum(1) >= 0
+    best = np.where(inside[:, None], q, np.nan)
+    best_d = np.where(inside, np.linalg.norm(p - q, axis=1), np.inf)
+    for u, w in ((a, b), (b, c), (c, a)):
+        e = w - u
+        t = np.clip(((p - u) * e).sum(1) / (e * e).sum(1), 0.0, 1.0)
+        s = u + t[:, None] * e
+        d = np.linalg.norm(p - s, axis=1)
+        closer = d < best_d
+        best[closer], best_d[closer] = s[closer], d[closer]
+    return best, best_d
 
 
 @pytest.mark.parametrize("which", ["sphere", "box"])
-def test_nearest_vertex_matches_brute_force(which, sphere, box):
+def test_closest_face_matches_brute_force(which, sphere, box):
     mesh, grid = sphere if which == "sphere" else box
     v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces)
     rng = np.random.default_rng(4)
-    idx = rng.choice(grid.n_nodes, size=min(grid.n_nodes, 3000), replace=False)
+    idx = rng.choice(grid.n_nodes, size=min(grid.n_nodes, 300), replace=False)
     p = grid.node_positions()[idx]
-    d2 = ((p[:, None, :] - v[None, :, :]) ** 2).sum(axis=2)
-    best = d2.min(axis=1)
-    got = d2[np.arange(len(p)), grid.nearest[idx]]
-    # Ties may pick any vertex; float32 leaves ~1e-7 m of slack in the comparison.
-    assert np.all(np.sqrt(got) - np.sqrt(best) <= 1e-6)
-    agree = np.mean(grid.nearest[idx] == d2.argmin(axis=1))
-    print(f"nearest ({which}): same index as brute force at {100 * agree:.1f}% of nodes, rest are ties")
+    # The node's face is a face of the mesh (its three vertices, in its winding).
+    faces = {tuple(np.roll(t, k)) for t in f.tolist() for k in range(3)}
+    assert all(tuple(t) in faces for t in grid.face[idx].tolist())
+    # Its distance is the node's |distance|, and no face is closer (ties: any).
+    face = grid.face[idx]
+    _, got = closest_on_triangles(p, v[face[:, 0]], v[face[:, 1]], v[face[:, 2]])
+    assert np.allclose(got, np.abs(grid.distance[idx]), atol=1e-6)
+    pf = np.repeat(p, len(f), axis=0)
+    tri = np.tile(f, (len(p), 1))
+    _, all_d = closest_on_triangles(pf, v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]])
+    assert np.all(got <= all_d.reshape(len(p), len(f)).min(axis=1) + 1e-6)
+
+
+@functools.cache
+def weights_kernel(scalar):
+    vec3 = types_for(scalar).vec3
+    weights = triangle_weights_func(scalar)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k(p: wp.array(dtype=vec3), a: wp.array(dtype=vec3), b: wp.array(dtype=vec3),
+          c: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):  # fmt: skip
+        i = wp.tid()
+        out[i] = weights(p[i], a[i], b[i], c[i])
+
+    return k
+
+
+@pytest.mark.parametrize("precision", [np.float32, np.float64])
+def test_triangle_weights_give_the_closest_point(precision):
+    """Random triangles and points all round them (corners, edges, the face, both sides)."""
+    scalar = wp.float32 if precision == np.float32 else wp.float64
+    vec3 = types_for(scalar).vec3
+    rng = np.random.default_rng(7)
+    n = 4000
+    a, b, c = (rng.normal(size=(n, 3)) for _ in range(3))
+    p = (a + b + c) / 3 + 1.5 * rng.normal(size=(n, 3))
+    arrays = [wp.array(x.astype(precision), dtype=vec3) for x in (p, a, b, c)]
+    out = wp.zeros(n, dtype=vec3)
+    wp.launch(weights_kernel(scalar), dim=n, inputs=arrays, outputs=[out])
+    w = out.numpy().astype(np.float64)
+    assert np.all(w >= 0.0) and np.allclose(w.sum(axis=1), 1.0, atol=1e-5)
+    got = w[:, :1] * a + w[:, 1:2] * b + w[:, 2:] * c
+    expected, _ = closest_on_triangles(p, a, b, c)
+    tol = 1e-4 if precision == np.float32 else 1e-9
+    assert np.abs(got - expected).max() < tol
+    # Each kind of region was visited: a corner (one weight), an edge (two), the face (three).
+    kinds = set((w > 0).sum(axis=1).tolist())
+    assert kinds == {1, 2, 3}
 
 
 # ---------------------------------------------------------------------------
@@ -375,7 +444,7 @@ def test_pack_layout(sphere, box):
     assert packed.count.tolist() == [a.n_nodes, b.n_nodes]
     assert packed.dims.tolist() == [list(a.dims), list(b.dims)]
     assert np.array_equal(packed.distance[a.n_nodes :], b.distance)
-    assert np.array_equal(packed.nearest[: a.n_nodes], a.nearest)
+    assert np.array_equal(packed.face[: a.n_nodes], a.face)
     assert np.array_equal(packed.origin[1], b.origin) and packed.cell[1] == b.cell
     empty = pack_grids([])
     assert empty.n_grids == 0 and empty.distance.shape == (0,) and empty.origin.shape == (0, 3)
