@@ -703,10 +703,16 @@ def main(argv: list[str] | None = None) -> int:
         help="keep at most this many objects per scene",
     )
     p.add_argument(
-        "--ref-start", type=int_at_least(1), default=64, help="substeps of the first reference run"
+        "--ref-start",
+        type=int_at_least(1),
+        default=None,
+        help="substeps of the first reference run (default 64; 8 with --quick)",
     )
     p.add_argument(
-        "--ref-max", type=int_at_least(1), default=4096, help="cap of the reference's substeps per frame"
+        "--ref-max",
+        type=int_at_least(1),
+        default=None,
+        help="cap of the reference's substeps per frame (default 4096; 32 with --quick)",
     )
     p.add_argument(
         "--ref-tol", type=number_above(0), default=1.0e-6, help="reference convergence tolerance / L"
@@ -727,9 +733,12 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     out = Path(args.out)
+    # --quick has a cheaper reference, unless one is asked for.
+    ref_start = args.ref_start if args.ref_start is not None else (8 if args.quick else 64)
+    ref_max = args.ref_max if args.ref_max is not None else (32 if args.quick else 4096)
     problem = None
-    if args.ref_max < args.ref_start:
-        problem = f"--ref-max ({args.ref_max}) must be >= --ref-start ({args.ref_start})"
+    if ref_max < ref_start:
+        problem = f"--ref-max ({ref_max}) must be >= --ref-start ({ref_start})"
     else:
         try:
             out.mkdir(parents=True, exist_ok=True)
@@ -746,10 +755,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         scenes = scenes[:1]
         frames = args.frames if args.frames is not None else 6
-        ref_start, ref_max = 8, 32
     else:
         frames = args.frames if args.frames is not None else DEFAULT_FRAMES
-        ref_start, ref_max = args.ref_start, args.ref_max
 
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)

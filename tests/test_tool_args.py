@@ -43,6 +43,8 @@ BAD = [
     (["tradeoff", "--friction", "-1"], "argument --friction: must be a finite number >= 0"),
     (["tradeoff", "--device", "nope"], "argument --device: Invalid device identifier: nope"),
     (["tradeoff", "--ref-start", "64", "--ref-max", "32"], "--ref-max (32) must be >= --ref-start (64)"),
+    # --quick takes an asked-for reference start (it ignored it before) against its own cap of 32.
+    (["tradeoff", "--quick", "--ref-start", "64"], "--ref-max (32) must be >= --ref-start (64)"),
 ]
 
 
