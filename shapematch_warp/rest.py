@@ -23,6 +23,8 @@ Cases (SI units; collisions with thickness 10 mm, restitution 0):
 - ``ball_on_slope``: one sphere resting on a face, gravity tilted by 6° (a
   6° slope, friction 0.6). The 42-vertex polyhedron tips over an edge of
   its face only beyond 9.0°, so it should stay put;
+- ``ball_on_slab``: the same on a pinned rigid slab instead of the ground
+  (an object pair's contact);
 - ``box_on_slope``: a cube (0.3 m) on a 40° slope with friction 1: it tips
   at 45° and slides beyond tan⁻¹ 1 = 45°, so it should stay put.
 
@@ -177,6 +179,29 @@ def ball_on_slope(angle_deg: float = 6.0, sleep: bool = False) -> Model:
     return on_slope(ball_mesh(), angle_deg, 0.6, sleep=sleep)
 
 
+def ball_on_slab(angle_deg: float = 6.0, sleep: bool = False) -> Model:
+    """``ball_on_slope`` on a pinned rigid slab (1.6 m x 1 m x 0.2 m) instead of the ground.
+
+    The contact is then an object pair's: rigid-body impulses through each
+    contact point, which resist the roll that the ground's vertex contacts
+    do not (README, known limitations).
+    """
+    t = math.radians(angle_deg)
+    b = ModelBuilder(gravity=(9.81 * math.sin(t), 0.0, -9.81 * math.cos(t)))
+    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
+    if sleep:
+        b.set_sleep()
+    slab = make_primitive("box", extents=[1.6, 1.0, 0.2], subdivisions=8)
+    b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=3e4), position=(0.4, 0.0, -0.1),
+                 pinned=np.arange(len(slab.vertices)))  # fmt: skip
+    ball = ball_mesh()
+    q, height = _resting_on_face(ball.vertices, ball.faces)
+    b.add_object(
+        ball.vertices, ball.faces, _soft(), position=(0.0, 0.0, height + THICKNESS), rotation=tuple(q)
+    )
+    return b.finalize("cpu")
+
+
 def box_on_slope(angle_deg: float = 40.0, sleep: bool = False) -> Model:
     """A soft cube of 0.3 m on a slope of ``angle_deg`` (friction 1)."""
     return on_slope(
@@ -198,6 +223,7 @@ CASES: dict[str, Case] = {
     "pile_turned": Case(lambda seed, sleep: sphere_pile(seed, sleep, turned=True), seeded=True),
     "pyramid": Case(lambda seed, sleep: sphere_pyramid(sleep)),
     "ball_on_slope": Case(lambda seed, sleep: ball_on_slope(sleep=sleep)),
+    "ball_on_slab": Case(lambda seed, sleep: ball_on_slab(sleep=sleep)),
     "box_on_slope": Case(lambda seed, sleep: box_on_slope(sleep=sleep)),
 }
 

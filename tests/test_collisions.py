@@ -134,6 +134,20 @@ def test_pyramid_of_spheres_comes_to_rest(substeps):
 
 
 @pytest.mark.parametrize("substeps", [2, 16])
+def test_ball_on_a_pinned_slab_rolls_only_beyond_its_tipping_angle(substeps):
+    # The 42-vertex sphere resting on a face tips over an edge of it beyond
+    # 9.0-10.8 degrees. On a pinned slab the contact is an object pair's, with
+    # rigid-body impulses through each contact point: it holds at 8 degrees and
+    # rolls at 12 (measured: 0.0 / 0.0 mm in the third second at 2 / 16
+    # substeps, and 349.5 / 133.9 mm). On the ground it rolls from 6 degrees
+    # (README, known limitations; `ball_on_slope` in shapematch rest).
+    x1, x2, v, _ = rest.settle_and_watch(rest.ball_on_slab(8.0), substeps, threads=1)
+    _assert_still(x1, x2, v)
+    x1, x2, _v, _ = rest.settle_and_watch(rest.ball_on_slab(12.0), substeps, threads=1)
+    assert np.abs(x2 - x1).max() > 0.05, np.abs(x2 - x1).max()
+
+
+@pytest.mark.parametrize("substeps", [2, 16])
 def test_pile_of_spheres_comes_to_rest(substeps):
     # 16 soft spheres in two and a half layers, each turned at random, dropped
     # into a 1 m x 1 m box of four static walls on the ground. One drop of a
