@@ -505,7 +505,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                             j1 = int(b0)
                             j2 = int(b0)
                             bw = vec3(scalar(0.0))
-                            dent_j = vec3(scalar(0.0))
+                            dent = vec3(scalar(0.0))
                             if glen > scalar(0.0) and node >= 0:
                                 tri = grid_face[node]
                                 j0 = b0 + tri[0]
@@ -519,12 +519,12 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                 # point's displacement from its place under B's linear
                                 # fit, from its face's vertices (see collide_kernel).
                                 cb = vec3(object_center[b])
-                                dent_j = (
+                                dent = (
                                     bw[0] * (vec3(x[j0]) - (cb + F * vec3(vertex_rest[j0])))
                                     + bw[1] * (vec3(x[j1]) - (cb + F * vec3(vertex_rest[j1])))
                                     + bw[2] * (vec3(x[j2]) - (cb + F * vec3(vertex_rest[j2])))
                                 )
-                                phi = phi - wp.dot(dent_j, n)
+                                phi = phi - wp.dot(dent, n)
                             else:
                                 phi = scalar(1.0e30)
                             if phi < reach:
@@ -696,7 +696,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                         off_t = vec3(scalar(0.0))
                                         anchored = impulses.anchor_partner[i] == b
                                         if anchored:
-                                            off = p - (c + F * impulses.anchor[i] + dent_j)
+                                            off = p - (c + F * impulses.anchor[i] + dent)
                                             off_t = off - wp.dot(off, n) * n
                                         sticking = new_n > scalar(0.0) and wp.length(new_t) < (
                                             scalar(STICK) * friction * new_n
@@ -705,7 +705,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                             lt_off = wp.length(off_t)
                                             corr_t = -off_t * wp.min(scalar(1.0), max_push_speed * h / lt_off)
                                         else:
-                                            impulses.anchor[i] = F_inv * (p - c - dent_j)
+                                            impulses.anchor[i] = F_inv * (p - c - dent)
                                             impulses.anchor_partner[i] = b
                                     corr = depth * n + corr_t
                                     # The sliding is reduced in velocity as the positions
