@@ -1,4 +1,5 @@
-"""Signed distance grids: the kernel that fills one, and the Warp function that samples one.
+"""Signed distance grids: the kernel that fills one, the Warp function that samples one,
+and the closest point of a node's face (as barycentric weights).
 
 Host side (grid layout, building, packing): :mod:`shapematch_warp.sdf`.
 
