@@ -161,16 +161,31 @@ def _resting_on_face(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
     return q, float(-(v @ _rotation_matrix(q).T)[:, 2].min())
 
 
-def on_slope(mesh, angle_deg: float, friction: float, model: str = "quadratic", sleep: bool = False) -> Model:
-    """``mesh`` resting on a face on the level ground, gravity tilted by ``angle_deg`` about y (a slope)."""
+def on_slope(
+    mesh, angle_deg: float, friction: float, model: str = "quadratic", sleep: bool = False, slab: bool = False
+) -> Model:
+    """``mesh`` resting on a face on the level ground, gravity tilted by ``angle_deg`` about y (a slope).
+
+    With ``slab``, on a pinned rigid slab (1.6 m x 1 m x 0.2 m, top at z = 0) instead of the
+    ground: the contact is then an object pair's, and the mesh starts a thickness above it.
+    """
     t = math.radians(angle_deg)
     b = ModelBuilder(gravity=(9.81 * math.sin(t), 0.0, -9.81 * math.cos(t)))
-    b.set_ground(0.0, 0.0, friction)
+    lift = 0.0
+    if slab:
+        board = make_primitive("box", extents=[1.6, 1.0, 0.2], subdivisions=8)
+        b.add_object(board.vertices, board.faces, Material(model="rigid", stiffness=3e4),
+                     position=(0.4, 0.0, -0.1), pinned=np.arange(len(board.vertices)))  # fmt: skip
+        lift = THICKNESS
+    else:
+        b.set_ground(0.0, 0.0, friction)
     b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=friction)
     if sleep:
         b.set_sleep()
     q, height = _resting_on_face(mesh.vertices, mesh.faces)
-    b.add_object(mesh.vertices, mesh.faces, _soft(model), position=(0.0, 0.0, height), rotation=tuple(q))
+    b.add_object(
+        mesh.vertices, mesh.faces, _soft(model), position=(0.0, 0.0, height + lift), rotation=tuple(q)
+    )
     return b.finalize("cpu")
 
 
@@ -180,26 +195,13 @@ def ball_on_slope(angle_deg: float = 6.0, sleep: bool = False) -> Model:
 
 
 def ball_on_slab(angle_deg: float = 6.0, sleep: bool = False) -> Model:
-    """``ball_on_slope`` on a pinned rigid slab (1.6 m x 1 m x 0.2 m) instead of the ground.
+    """``ball_on_slope`` on a pinned rigid slab instead of the ground (``on_slope`` with ``slab``).
 
     The contact is then an object pair's: rigid-body impulses through each
     contact point, which resist the roll that the ground's vertex contacts
     do not (README, known limitations).
     """
-    t = math.radians(angle_deg)
-    b = ModelBuilder(gravity=(9.81 * math.sin(t), 0.0, -9.81 * math.cos(t)))
-    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
-    if sleep:
-        b.set_sleep()
-    slab = make_primitive("box", extents=[1.6, 1.0, 0.2], subdivisions=8)
-    b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=3e4), position=(0.4, 0.0, -0.1),
-                 pinned=np.arange(len(slab.vertices)))  # fmt: skip
-    ball = ball_mesh()
-    q, height = _resting_on_face(ball.vertices, ball.faces)
-    b.add_object(
-        ball.vertices, ball.faces, _soft(), position=(0.0, 0.0, height + THICKNESS), rotation=tuple(q)
-    )
-    return b.finalize("cpu")
+    return on_slope(ball_mesh(), angle_deg, 0.6, sleep=sleep, slab=True)
 
 
 def box_on_slope(angle_deg: float = 40.0, sleep: bool = False) -> Model:
