@@ -73,6 +73,9 @@ _SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
 DEFAULT_SCENES = ("three_shapes.toml", "many_bouncing.toml")
 DEFAULT_MAX_OBJECTS = 96
 DEFAULT_FRAMES = 90
+# The reference's first and largest substeps per frame, and with --quick (a smoke test).
+REFERENCE_SUBSTEPS = (64, 4096)
+QUICK_REFERENCE_SUBSTEPS = (8, 32)
 # A vertex this close to the ground (relative to L) is touching it: the ground
 # projection puts it exactly on the plane, but a frame may end just after it
 # has started to rebound.
@@ -706,13 +709,15 @@ def main(argv: list[str] | None = None) -> int:
         "--ref-start",
         type=int_at_least(1),
         default=None,
-        help="substeps of the first reference run (default 64; 8 with --quick)",
+        help=f"substeps of the first reference run (default {REFERENCE_SUBSTEPS[0]};"
+        f" {QUICK_REFERENCE_SUBSTEPS[0]} with --quick)",
     )
     p.add_argument(
         "--ref-max",
         type=int_at_least(1),
         default=None,
-        help="cap of the reference's substeps per frame (default 4096; 32 with --quick)",
+        help=f"cap of the reference's substeps per frame (default {REFERENCE_SUBSTEPS[1]};"
+        f" {QUICK_REFERENCE_SUBSTEPS[1]} with --quick)",
     )
     p.add_argument(
         "--ref-tol", type=number_above(0), default=1.0e-6, help="reference convergence tolerance / L"
@@ -734,8 +739,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     out = Path(args.out)
     # --quick has a cheaper reference, unless one is asked for.
-    ref_start = args.ref_start if args.ref_start is not None else (8 if args.quick else 64)
-    ref_max = args.ref_max if args.ref_max is not None else (32 if args.quick else 4096)
+    default_start, default_max = QUICK_REFERENCE_SUBSTEPS if args.quick else REFERENCE_SUBSTEPS
+    ref_start = args.ref_start if args.ref_start is not None else default_start
+    ref_max = args.ref_max if args.ref_max is not None else default_max
     problem = None
     if ref_max < ref_start:
         problem = f"--ref-max ({ref_max}) must be >= --ref-start ({ref_start})"
