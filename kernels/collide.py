@@ -211,7 +211,16 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
     each pair's corrections, scaled by 1 / max(n_i, n_j) (n_j the largest of
     the face's three) on all of its vertices and 1 / max(n_A, n_B) on both
     objects, so that every velocity change stays equal and opposite
-    (momentum is kept exactly) and none is applied many times over.
+    (momentum is kept exactly) and none is applied many times over. An
+    object the impulses do not move (pinned or asleep) is left out of
+    1 / max(n_A, n_B): its pairs do not share it. Counted, a ball landing
+    at 1 m/s on a pinned slab that 8 other balls rest on, 0.1 m away,
+    still approached at 0.69 m/s after its first substep at 2 substeps
+    (0.06 m/s with the slab to itself); now 0.06 with or without them. The
+    vertices' 1 / max(n_i, n_j) still counts pinned face vertices' pairs:
+    without it (i's push not shared) the ball on a pinned slab at 8° kept
+    a vertex flickering at 0.10 m/s at 2 substeps (creep 4.5 mm in the
+    third second, 0.0 with it).
 
     A pair (vertex i of A, B's contact point) is active while i is closer
     than ``thickness`` to B's surface. The point is the closest point to
@@ -641,7 +650,13 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                             new_t = in_cone(new_n, impulses.warm_tangent[i], n, friction)
                                     else:
                                         bounce = int(first != 0 and -Vn > bounce_speed)
-                                        share_ab = scalar(1.0) / wp.max(scalar(1.0), wp.max(na, nb))
+                                        # Shared over the pairs of the objects it moves (an
+                                        # anchored or sleeping one's pairs take nothing).
+                                        na_moved = wp.where(wa > scalar(0.0), na, scalar(0.0))
+                                        nb_moved = wp.where(wb > scalar(0.0), nb, scalar(0.0))
+                                        share_ab = scalar(1.0) / wp.max(
+                                            scalar(1.0), wp.max(na_moved, nb_moved)
+                                        )
                                         new_n, new_t = accumulate_impulse(
                                             old_n, old_t, n, u, Vn, gap, bounce, restitution, friction,
                                             share_ab, depth > scalar(0.0), wa, wb, Ia, Ib, ra, rb,

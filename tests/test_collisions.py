@@ -264,6 +264,47 @@ def test_pinned_object_holds_what_rests_on_it():
     assert np.abs(x2[box_x] - x1[box_x]).max() < 1e-3, np.abs(x2[box_x] - x1[box_x]).max()
 
 
+def _landing_on_a_shared_slab(others: int) -> np.ndarray:
+    """A rigid ball landing at 1 m/s on a pinned slab with ``others`` balls resting on it 0.1 m apart.
+
+    Returns the landing ball's mean velocity after each of its first 3 substeps (2 a frame).
+    """
+    ball = rest.ball_mesh()
+    q, height = rest._resting_on_face(ball.vertices, ball.faces)
+    b = ModelBuilder()
+    b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
+    slab = make_primitive("box", extents=[3.6, 0.4, 0.2], subdivisions=8)
+    b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=3e4),
+                 position=(1.6, 0.0, -0.1), pinned=np.arange(len(slab.vertices)))  # fmt: skip
+    rigid = Material(model="rigid", stiffness=3e4)
+    b.add_object(ball.vertices, ball.faces, rigid, position=(0.0, 0.0, height + 1.2 * THICKNESS),
+                 rotation=tuple(q), velocity=(0.3, 0.0, -1.0))  # fmt: skip
+    for k in range(others):
+        position = (0.4 * (k + 1), 0.0, height + 0.9 * THICKNESS)
+        b.add_object(ball.vertices, ball.faces, rigid, position=position, rotation=tuple(q))
+    model = b.finalize("cpu")
+    state = model.state()
+    solver = Solver(model, 1.0 / 120, threads=1)
+    landing = _slices(model)[1]
+    out = []
+    for _ in range(3):
+        solver.step(state)
+        out.append(state.v.numpy()[landing].astype(np.float64).mean(0))
+    return np.array(out)
+
+
+def test_a_pinned_object_shares_no_contact_between_its_pairs():
+    # A pinned slab takes no rigid-body impulse, so its pairs with other objects
+    # must not divide the impulses of a ball landing on it (they did: with 8
+    # balls resting on the slab, 0.1 m away, the ball still approached at 0.69
+    # m/s after its first substep, against 0.06 m/s with the slab to itself).
+    # Measured now: at most 0.012 m/s apart over the 3 substeps (the vertices'
+    # pushes still share the slab's long faces with the other balls' pairs).
+    alone, shared = _landing_on_a_shared_slab(0), _landing_on_a_shared_slab(8)
+    assert alone[0, 2] > -0.2, alone  # stopped (from -1 m/s)
+    np.testing.assert_allclose(shared, alone, atol=0.03)
+
+
 @pytest.mark.parametrize("substeps", [2, 16])
 def test_contact_impulses_carry_a_resting_load(substeps):
     # A box at rest on an anchored slab tilted by 20 degrees (friction 0.8 >
