@@ -13,7 +13,13 @@ ends every substep with two launches over the objects:
    touch before it touches it, and marks again before it has moved that far;
 2. :func:`update_kernel`: a marked object wakes (awake, its still time
    restarts: nothing falls asleep beside a moving object); an awake one
-   still for the sleep time falls asleep, its velocity zeroed.
+   still for the sleep time falls asleep, its velocity zeroed. A mark
+   restarts the still time from where the object is then, not from where
+   its last still time began: kept from there, an object that had crept
+   most of the sleep distance was "moving" a few millimetres after the
+   mark and marked its own neighbours, and the marks went round a pile
+   (the 1000 objects of ``scenes/pile.toml``: 220 asleep at 10 s, over
+   1800 wakes from the third second on; now all asleep at 7 s).
 
 Two kernels, because every mark must be in before an object decides; each
 writes only its own object's state, except the marks, which every writer
@@ -110,17 +116,22 @@ def update_kernel(storage):
         object_vertex_start: wp.array(dtype=wp.int32),
         object_offset: int,
         sleep_time: wp.float32,
+        x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
         asleep: wp.array(dtype=wp.int32),
         still_time: wp.array(dtype=wp.float32),
+        still_from: wp.array(dtype=st.vec3),
         woken: wp.array(dtype=wp.int32),
     ):
         o = wp.tid() + object_offset
         if woken[o] != 0:
             # Woken (or, awake, kept awake: nothing falls asleep beside a moving object).
+            # Its still time starts again, and from where it is now.
             woken[o] = 0
             asleep[o] = 0
             still_time[o] = wp.float32(0.0)
+            for i in range(object_vertex_start[o], object_vertex_start[o + 1]):
+                still_from[i] = x[i]
         elif asleep[o] == 0 and still_time[o] >= sleep_time:
             asleep[o] = 1
             for i in range(object_vertex_start[o], object_vertex_start[o + 1]):

@@ -349,8 +349,8 @@ class Solver:
         ]  # fmt: skip
         update = [
             self._record(self._update, count, [
-                m.object_vertex_start, first, wp.float32(sleep.time), state.v, state.asleep,
-                state.still_time, self._woken,
+                m.object_vertex_start, first, wp.float32(sleep.time), state.x, state.v, state.asleep,
+                state.still_time, state.still_from, self._woken,
             ])
             for first, count in self.shards
         ]  # fmt: skip

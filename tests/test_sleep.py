@@ -2,9 +2,11 @@
 
 import numpy as np
 import pytest
+import warp as wp
 from penetration import penetration_depths
 
 from shapematch_warp import Material, ModelBuilder, Solver
+from shapematch_warp.kernels.sleep import measure_kernel, update_kernel
 from shapematch_warp.meshes import make_primitive
 
 BOX = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
@@ -111,3 +113,36 @@ def test_run_summary_counts_the_sleeping_objects(tmp_path):
     assert asleep.asleep == 1 and "1 objects, 1 asleep at the end" in asleep.line()
     awake = run_scene(parse_scene(text.replace("[OPTIONAL]", "")), write=False)
     assert awake.asleep is None and "asleep" not in awake.line()
+
+
+def test_a_woken_object_measures_its_stillness_from_where_it_woke():
+    # The sleep stages on their own: one object of 4 vertices, which has crept
+    # 9 mm (under the sleep distance of 10 mm) when a moving neighbour marks it.
+    # Its still time restarts, and so must the place it is measured from:
+    # measured from where it was before, 2 mm more made it "moving" at once,
+    # and in a pile each such object marked its own neighbours in turn. The
+    # 1000-object scenes/pile.toml with [sleep] had 220 objects asleep at 10 s
+    # that way, and all 1000 at 7 s once marks restart the place too.
+    h, distance = 1.0 / 240, 0.01
+    start = np.zeros((4, 3), np.float32)
+    start[:, 0] = np.arange(4)
+    crept, on = np.array([0.009, 0.0, 0.0], np.float32), np.array([0.011, 0.0, 0.0], np.float32)
+    vertex_start = wp.array([0, 4], dtype=wp.int32)
+    x = wp.array(start + crept, dtype=wp.vec3)
+    v = wp.zeros(4, dtype=wp.vec3)
+    still_from = wp.array(start, dtype=wp.vec3)
+    asleep = wp.zeros(1, dtype=wp.int32)
+    still_time = wp.array([0.3], dtype=wp.float32)
+    woken = wp.array([1], dtype=wp.int32)
+    update = update_kernel(wp.float32)
+    wp.launch(update, 1, [vertex_start, 0, 0.5, x, v, asleep, still_time, still_from, woken])
+    assert still_time.numpy()[0] == 0.0 and woken.numpy()[0] == 0
+    np.testing.assert_array_equal(still_from.numpy(), x.numpy())
+    # 2 mm on from where it was marked (11 mm from where it was still before): still.
+    x = wp.array(start + on, dtype=wp.vec3)
+    lower = wp.zeros(1, dtype=wp.vec3f)
+    measure = measure_kernel(wp.float32, wp.float64, False)
+    inputs = [vertex_start, 0, h, distance, 0.0, 0, lower, lower, x, v, asleep, still_time, still_from, woken]
+    wp.launch(measure, 1, inputs)
+    assert still_time.numpy()[0] == pytest.approx(h), still_time.numpy()
+    np.testing.assert_allclose(still_from.numpy(), start + crept, atol=1e-7)
