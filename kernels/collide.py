@@ -213,10 +213,10 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
     objects, so that every velocity change stays equal and opposite
     (momentum is kept exactly) and none is applied many times over. An
     object the impulses do not move (pinned or asleep) is left out of
-    1 / max(n_A, n_B): its pairs do not share it. Counted, a ball landing
-    at 1 m/s on a pinned slab that 8 other balls rest on, 0.1 m away,
-    still approached at 0.69 m/s after its first substep at 2 substeps
-    (0.06 m/s with the slab to itself); now 0.06 with or without them. The
+    1 / max(n_A, n_B): its pairs do not share it. Shared over them, a ball
+    landing at 1 m/s on a pinned slab that 8 other balls rest on, 0.1 m
+    away, still approached at 0.69 m/s after its first substep at 2
+    substeps (0.06 m/s with the slab to itself); now 0.07. The
     vertices' 1 / max(n_i, n_j) still counts pinned face vertices' pairs:
     without it (i's push not shared) the ball on a pinned slab at 8° kept
     a vertex flickering at 0.10 m/s at 2 substeps (creep 4.5 mm in the
