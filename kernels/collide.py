@@ -32,8 +32,10 @@ so far and written each object's bounds and frame, see
    applied, then the ground and static colliders again.
 
 Steps 2-3 are relaxed (Jacobi) ``solver.CONTACT_ITERATIONS`` times per
-projection, each time with the objects' velocities taken afresh; the
-projections that follow carry the pushes to the whole of each object.
+projection (``solver.FIRST_PROJECTION_ITERATIONS`` in the first, on the
+prediction, where more projections follow), each time with the objects'
+velocities taken afresh; the projections that follow carry the pushes to
+the whole of each object.
 
 The objects' rigid-body impulses are accumulated per pair over the substep
 (the normal one stays >= 0, the friction within Coulomb's cone of the

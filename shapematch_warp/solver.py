@@ -55,6 +55,15 @@ _OBJECT_COST_IN_VERTICES = 100
 # to 0.01-0.06 m/s (4 seeds), but its creep stayed 4-11 mm in the third
 # second and the 2-substep cases gained nothing, for two more narrow phases.
 CONTACT_ITERATIONS = 2
+# Relaxation iterations of the first projection (on the prediction, after the
+# restart from the last substep's impulses) where more projections follow.
+# Measured over 128 drops of each sphere pile at 2 substeps (rest in the third
+# second; BENCHMARKS.md, "Rest stability"): 2 (CONTACT_ITERATIONS): 167 of 256;
+# 1: 205 (the stack of 5 boxes still rests: 2.9 mm, 0.9 with 2), and a narrow
+# phase less (bench --pile, 1000 objects: 22.9-25.0 against 29.2-30.8 µs per
+# object-step). 1 in every projection: 90 of 128 (82 with 2) but the stack
+# crept 29.9 mm; 3 in every projection: 42 of 128.
+FIRST_PROJECTION_ITERATIONS = 1
 
 
 @dataclass
@@ -407,7 +416,10 @@ class Solver:
         for projection in range(self.iterations):
             # The first projection's relaxation restarts from the last substep's
             # impulses (a pass that only applies them), then relaxes.
-            passes = ([True] if projection == 0 else []) + [False] * CONTACT_ITERATIONS
+            iterations = CONTACT_ITERATIONS
+            if projection == 0 and self.iterations > 1:
+                iterations = FIRST_PROJECTION_ITERATIONS
+            passes = ([True] if projection == 0 else []) + [False] * iterations
             count_pass, relaxation = [], []
             for p, restart in enumerate(passes):
                 motion, collide, apply = [], [], []

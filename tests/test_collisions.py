@@ -151,19 +151,20 @@ def test_ball_on_a_pinned_slab_rolls_only_beyond_its_tipping_angle(substeps):
 def test_pile_of_spheres_comes_to_rest(substeps):
     # 16 soft spheres in two and a half layers, each turned at random, dropped
     # into a 1 m x 1 m box of four static walls on the ground. One drop of a
-    # chaotic pile (seed 1): 2.2 / 0.8 mm in the third second at 2 / 16
-    # substeps, vmax 0.006 / 0.001 m/s. Not every drop rests (below).
+    # chaotic pile (seed 1): 1.3 / 1.1 mm in the third second at 2 / 16
+    # substeps, vmax 0.002 / 0.002 m/s. Not every drop rests (below).
     # Turned, not pole down: a sphere dropped on its pole vertex is balanced
     # on a point and tips onto a face when rounding sets it off. Pole down,
-    # seed 1 at 16 substeps has a bottom sphere tip in the third second (a
-    # 15° turn, 52.9 mm), which is that balance, not contact creep.
+    # seed 1 at 16 substeps had a bottom sphere tip in the third second (a
+    # 15° turn, 52.9 mm), which is that balance, not contact creep (now it
+    # creeps 6.3 mm there, vmax 0.059 m/s; not traced).
     _check_pile_at_rest(rest.sphere_pile(turned=True), substeps)
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known: at 2 substeps 6 of 8 drops of the pile rest in the third second "
-    "(1.7-14.2 mm, shapematch rest); issue 5 stays open for it",
+    reason="known: at 2 substeps 5 of 8 drops of the pile rest in the third second "
+    "(1.2-9.7 mm, shapematch rest; 80% over 256 drops); issue 5 stays open for it",
 )
 def test_every_drop_of_the_pile_comes_to_rest_at_2_substeps():
     # Seeds 1-8 of the pile above (jittered drop points), each within both limits.
