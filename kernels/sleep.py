@@ -19,7 +19,7 @@ ends every substep with two launches over the objects:
    most of the sleep distance was "moving" a few millimetres after the
    mark and marked its own neighbours, and the marks went round a pile
    (the 1000 objects of ``scenes/pile.toml``: 220 asleep at 10 s, over
-   1800 wakes from the third second on; now all asleep at 7 s).
+   1800 wakes from the third second on; now all asleep from 9 s on).
 
 Two kernels, because every mark must be in before an object decides; each
 writes only its own object's state, except the marks, which every writer

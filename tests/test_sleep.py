@@ -122,7 +122,7 @@ def test_a_woken_object_measures_its_stillness_from_where_it_woke():
     # measured from where it was before, 2 mm more made it "moving" at once,
     # and in a pile each such object marked its own neighbours in turn. The
     # 1000-object scenes/pile.toml with [sleep] had 220 objects asleep at 10 s
-    # that way, and all 1000 at 7 s once marks restart the place too.
+    # that way, and all 1000 from 9 s on once marks restart the place too.
     h, distance = 1.0 / 240, 0.01
     start = np.zeros((4, 3), np.float32)
     start[:, 0] = np.arange(4)
