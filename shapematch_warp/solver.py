@@ -61,8 +61,8 @@ CONTACT_ITERATIONS = 2
 # second; BENCHMARKS.md, "Rest stability"): 2 (CONTACT_ITERATIONS): 167 of 256;
 # 1: 205 (the stack of 5 boxes still rests: 2.9 mm, 0.9 with 2), and a narrow
 # phase less (bench --pile, 1000 objects: 22.9-25.0 against 29.2-30.8 µs per
-# object-step). 1 in every projection: 90 of 128 (82 with 2) but the stack
-# crept 29.9 mm; 3 in every projection: 42 of 128.
+# object-step). Over seeds 1-64 alone (82 of 128 with 2, 99 with 1): 1 in
+# every projection 90, but the stack crept 29.9 mm; 3 in every projection 42.
 FIRST_PROJECTION_ITERATIONS = 1
 
 
