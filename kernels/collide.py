@@ -498,9 +498,10 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                     p = vec3(x[i]) + oa
                     if p[0] >= lo[0] and p[1] >= lo[1] and p[2] >= lo[2]:
                         if p[0] <= hi[0] and p[1] <= hi[1] and p[2] <= hi[2]:
+                            p_rest = F_inv * (p - c)  # i in B's rest frame
                             phi, grad, node = sample(
                                 grid_distance, grid_offset[g], vec3(grid_origin[g]), scalar(grid_cell[g]),
-                                grid_dims[g], F_inv * (p - c),
+                                grid_dims[g], p_rest,
                             )  # fmt: skip
                             # Back to the world: the normal is F⁻ᵀ ∇φ, and the
                             # distance scales by the stretch along it.
@@ -523,7 +524,7 @@ def collide_kernel(storage, compute, pins: bool, counting: bool, shards: int, sl
                                 j1 = b0 + tri[1]
                                 j2 = b0 + tri[2]
                                 bw = triangle_weights(
-                                    F_inv * (p - c), vec3(vertex_rest[j0]), vec3(vertex_rest[j1]),
+                                    p_rest, vec3(vertex_rest[j0]), vec3(vertex_rest[j1]),
                                     vec3(vertex_rest[j2]),
                                 )  # fmt: skip
                                 # B's actual surface there, not its fitted one: the
