@@ -416,10 +416,10 @@ class Solver:
         for projection in range(self.iterations):
             # The first projection's relaxation restarts from the last substep's
             # impulses (a pass that only applies them), then relaxes.
-            iterations = CONTACT_ITERATIONS
+            relaxations = CONTACT_ITERATIONS
             if projection == 0 and self.iterations > 1:
-                iterations = FIRST_PROJECTION_ITERATIONS
-            passes = ([True] if projection == 0 else []) + [False] * iterations
+                relaxations = FIRST_PROJECTION_ITERATIONS
+            passes = ([True] if projection == 0 else []) + [False] * relaxations
             count_pass, relaxation = [], []
             for p, restart in enumerate(passes):
                 motion, collide, apply = [], [], []

@@ -274,10 +274,10 @@ def _landing_on_a_shared_slab(others: int) -> np.ndarray:
     q, height = rest._resting_on_face(ball.vertices, ball.faces)
     b = ModelBuilder()
     b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.6)
-    slab = make_primitive("box", extents=[3.6, 0.4, 0.2], subdivisions=8)
-    b.add_object(slab.vertices, slab.faces, Material(model="rigid", stiffness=3e4),
-                 position=(1.6, 0.0, -0.1), pinned=np.arange(len(slab.vertices)))  # fmt: skip
     rigid = Material(model="rigid", stiffness=3e4)
+    slab = make_primitive("box", extents=[3.6, 0.4, 0.2], subdivisions=8)
+    b.add_object(slab.vertices, slab.faces, rigid, position=(1.6, 0.0, -0.1),
+                 pinned=np.arange(len(slab.vertices)))  # fmt: skip
     b.add_object(ball.vertices, ball.faces, rigid, position=(0.0, 0.0, height + 1.2 * THICKNESS),
                  rotation=tuple(q), velocity=(0.3, 0.0, -1.0))  # fmt: skip
     for k in range(others):
