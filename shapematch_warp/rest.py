@@ -62,8 +62,8 @@ def ball_mesh():
     return make_primitive("icosphere", subdivisions=1, radius=BALL_RADIUS)
 
 
-def _soft(model: str = "quadratic") -> Material:
-    return Material(model=model, stiffness=3e4, beta=0.3, damping=3.0)
+def _soft(model: str = "quadratic", damping: float = 3.0) -> Material:
+    return Material(model=model, stiffness=3e4, beta=0.3, damping=damping)
 
 
 def box_stack(sleep: bool = False) -> Model:
@@ -162,12 +162,19 @@ def _resting_on_face(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
 
 
 def on_slope(
-    mesh, angle_deg: float, friction: float, model: str = "quadratic", sleep: bool = False, slab: bool = False
+    mesh,
+    angle_deg: float,
+    friction: float,
+    model: str = "quadratic",
+    sleep: bool = False,
+    slab: bool = False,
+    damping: float = 3.0,
 ) -> Model:
     """``mesh`` resting on a face on the level ground, gravity tilted by ``angle_deg`` about y (a slope).
 
     With ``slab``, on a pinned rigid slab (1.6 m x 1 m x 0.2 m, top at z = 0) instead of the
     ground: the contact is then an object pair's, and the mesh starts a thickness above it.
+    ``damping`` [1/s]: the mesh's material damping (see :class:`~shapematch_warp.builder.Material`).
     """
     t = math.radians(angle_deg)
     b = ModelBuilder(gravity=(9.81 * math.sin(t), 0.0, -9.81 * math.cos(t)))
@@ -184,7 +191,7 @@ def on_slope(
         b.set_sleep()
     q, height = _resting_on_face(mesh.vertices, mesh.faces)
     b.add_object(
-        mesh.vertices, mesh.faces, _soft(model), position=(0.0, 0.0, height + lift), rotation=tuple(q)
+        mesh.vertices, mesh.faces, _soft(model, damping), position=(0.0, 0.0, height + lift), rotation=tuple(q)
     )
     return b.finalize("cpu")
 
