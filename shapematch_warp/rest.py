@@ -190,9 +190,8 @@ def on_slope(
     if sleep:
         b.set_sleep()
     q, height = _resting_on_face(mesh.vertices, mesh.faces)
-    b.add_object(
-        mesh.vertices, mesh.faces, _soft(model, damping), position=(0.0, 0.0, height + lift), rotation=tuple(q)
-    )
+    material = _soft(model, damping)
+    b.add_object(mesh.vertices, mesh.faces, material, position=(0.0, 0.0, height + lift), rotation=tuple(q))
     return b.finalize("cpu")
 
 
