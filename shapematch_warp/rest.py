@@ -26,7 +26,10 @@ Cases (SI units; collisions with thickness 10 mm, restitution 0):
 - ``ball_on_slab``: the same on a pinned rigid slab instead of the ground
   (an object pair's contact);
 - ``box_on_slope``: a cube (0.3 m) on a 40° slope with friction 1: it tips
-  at 45° and slides beyond tan⁻¹ 1 = 45°, so it should stay put.
+  at 45° and slides beyond tan⁻¹ 1 = 45°, so it should stay put;
+- ``ball_undamped``: the sphere on a face on level ground with no material
+  damping (only the contacts dissipate), ``ball_undamped_slab`` the same on
+  the pinned slab: both should stay put.
 
 A slope is a tilted gravity over the level ground: the same contact, with
 no mesh ramp's own discretization in the way.
@@ -233,6 +236,10 @@ CASES: dict[str, Case] = {
     "ball_on_slope": Case(lambda seed, sleep: ball_on_slope(sleep=sleep)),
     "ball_on_slab": Case(lambda seed, sleep: ball_on_slab(sleep=sleep)),
     "box_on_slope": Case(lambda seed, sleep: box_on_slope(sleep=sleep)),
+    "ball_undamped": Case(lambda seed, sleep: on_slope(ball_mesh(), 0.0, 0.6, sleep=sleep, damping=0.0)),
+    "ball_undamped_slab": Case(
+        lambda seed, sleep: on_slope(ball_mesh(), 0.0, 0.6, sleep=sleep, slab=True, damping=0.0)
+    ),
 }
 
 

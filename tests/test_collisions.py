@@ -152,7 +152,7 @@ def test_a_lone_undamped_sphere_stays_still_on_a_pinned_slab(substeps):
     # No damping: only the contact dissipates. On a face on a pinned slab (an object
     # pair's contact, with rigid-body impulses) the sphere stays put (measured 0.004 /
     # 0.012 mm in the third second at 2 / 16 substeps, vmax < 0.0001 m/s).
-    model = rest.on_slope(rest.ball_mesh(), 0.0, 0.6, slab=True, damping=0.0)
+    model = rest.CASES["ball_undamped_slab"].build(1, False)
     x1, x2, v, _ = rest.settle_and_watch(model, substeps, threads=1)
     assert np.abs(x2 - x1).max() < 1.0e-4, np.abs(x2 - x1).max()
     assert np.abs(v).max() < 1.0e-3, np.abs(v).max()
@@ -170,7 +170,7 @@ def test_a_lone_undamped_sphere_stays_still_on_the_ground(substeps):
     # its rocking (README, known limitations). Supported as a rigid body there (a
     # warm-started impulse per object through its ground contacts, BENCHMARKS.md "Rest
     # stability"), it measured 0.00 mm at both.
-    model = rest.on_slope(rest.ball_mesh(), 0.0, 0.6, damping=0.0)
+    model = rest.CASES["ball_undamped"].build(1, False)
     x1, x2, v, _ = rest.settle_and_watch(model, substeps, threads=1)
     assert np.abs(x2 - x1).max() < 1.0e-4, np.abs(x2 - x1).max()
     assert np.abs(v).max() < 1.0e-3, np.abs(v).max()
