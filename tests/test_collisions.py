@@ -147,31 +147,27 @@ def test_ball_on_a_pinned_slab_rolls_only_beyond_its_tipping_angle(substeps):
     assert np.abs(x2 - x1).max() > 0.05, np.abs(x2 - x1).max()
 
 
-@pytest.mark.parametrize("substeps", [2, 16])
-def test_a_lone_undamped_sphere_stays_still_on_a_pinned_slab(substeps):
-    # No damping: only the contact dissipates. On a face on a pinned slab (an object
-    # pair's contact, with rigid-body impulses) the sphere stays put (measured 0.004 /
-    # 0.012 mm in the third second at 2 / 16 substeps, vmax < 0.0001 m/s).
-    model = rest.CASES["ball_undamped_slab"].build(1, False)
-    x1, x2, v, _ = rest.settle_and_watch(model, substeps, threads=1)
-    assert np.abs(x2 - x1).max() < 1.0e-4, np.abs(x2 - x1).max()
-    assert np.abs(v).max() < 1.0e-3, np.abs(v).max()
-
-
-@pytest.mark.xfail(
+_ROCKS_ON_THE_GROUND = pytest.mark.xfail(
     strict=True,
     reason="known: the ground holds only the touching vertices, and an undamped sphere rocks on it "
     "(4.1 / 3.5 mm in the third second at 2 / 16 substeps, vmax 0.017 m/s); issue 5 stays open for it",
 )
+
+
+@pytest.mark.parametrize(
+    "case", ["ball_undamped_slab", pytest.param("ball_undamped", marks=_ROCKS_ON_THE_GROUND)]
+)
 @pytest.mark.parametrize("substeps", [2, 16])
-def test_a_lone_undamped_sphere_stays_still_on_the_ground(substeps):
-    # The same on the ground, whose contacts push and hold only the touching vertices:
-    # the fit spreads each push over the sphere and nothing at the object level holds
-    # its rocking (README, known limitations). Supported as a rigid body there (a
-    # warm-started impulse per object through its ground contacts, BENCHMARKS.md "Rest
-    # stability"), it measured 0.00 mm at both.
-    model = rest.CASES["ball_undamped"].build(1, False)
-    x1, x2, v, _ = rest.settle_and_watch(model, substeps, threads=1)
+def test_a_lone_undamped_sphere_stays_still(case, substeps):
+    # No damping: only the contact dissipates. On a face on a pinned slab (an object
+    # pair's contact, with rigid-body impulses) the sphere stays put (measured 0.004 /
+    # 0.012 mm in the third second at 2 / 16 substeps, vmax < 0.0001 m/s). On the
+    # ground, whose contacts push and hold only the touching vertices, the fit spreads
+    # each push over the sphere and nothing at the object level holds its rocking
+    # (README, known limitations); supported as a rigid body there (a warm-started
+    # impulse per object through its ground contacts, BENCHMARKS.md "Rest stability")
+    # it measured 0.00 mm at both.
+    x1, x2, v, _ = rest.settle_and_watch(rest.CASES[case].build(1, False), substeps, threads=1)
     assert np.abs(x2 - x1).max() < 1.0e-4, np.abs(x2 - x1).max()
     assert np.abs(v).max() < 1.0e-3, np.abs(v).max()
 
