@@ -198,19 +198,19 @@ def on_slope(
     return b.finalize("cpu")
 
 
-def ball_on_slope(angle_deg: float = 6.0, sleep: bool = False) -> Model:
-    """One soft sphere on one of its faces on a slope of ``angle_deg`` (friction 0.6)."""
-    return on_slope(ball_mesh(), angle_deg, 0.6, sleep=sleep)
+def ball_on_slope(angle_deg: float = 6.0, sleep: bool = False, damping: float = 3.0) -> Model:
+    """One soft sphere on one of its faces on a slope of ``angle_deg`` (friction 0.6; ``damping`` [1/s])."""
+    return on_slope(ball_mesh(), angle_deg, 0.6, sleep=sleep, damping=damping)
 
 
-def ball_on_slab(angle_deg: float = 6.0, sleep: bool = False) -> Model:
+def ball_on_slab(angle_deg: float = 6.0, sleep: bool = False, damping: float = 3.0) -> Model:
     """``ball_on_slope`` on a pinned rigid slab instead of the ground (``on_slope`` with ``slab``).
 
     The contact is then an object pair's: rigid-body impulses through each
     contact point, which resist the roll that the ground's vertex contacts
     do not (README, known limitations).
     """
-    return on_slope(ball_mesh(), angle_deg, 0.6, sleep=sleep, slab=True)
+    return on_slope(ball_mesh(), angle_deg, 0.6, sleep=sleep, slab=True, damping=damping)
 
 
 def box_on_slope(angle_deg: float = 40.0, sleep: bool = False) -> Model:
@@ -236,10 +236,8 @@ CASES: dict[str, Case] = {
     "ball_on_slope": Case(lambda seed, sleep: ball_on_slope(sleep=sleep)),
     "ball_on_slab": Case(lambda seed, sleep: ball_on_slab(sleep=sleep)),
     "box_on_slope": Case(lambda seed, sleep: box_on_slope(sleep=sleep)),
-    "ball_undamped": Case(lambda seed, sleep: on_slope(ball_mesh(), 0.0, 0.6, sleep=sleep, damping=0.0)),
-    "ball_undamped_slab": Case(
-        lambda seed, sleep: on_slope(ball_mesh(), 0.0, 0.6, sleep=sleep, slab=True, damping=0.0)
-    ),
+    "ball_undamped": Case(lambda seed, sleep: ball_on_slope(0.0, sleep, damping=0.0)),
+    "ball_undamped_slab": Case(lambda seed, sleep: ball_on_slab(0.0, sleep, damping=0.0)),
 }
 
 
