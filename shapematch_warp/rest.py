@@ -10,6 +10,8 @@ depends on how it fell, so the pile is dropped with ``seeds`` jitters.
 Cases (SI units; collisions with thickness 10 mm, restitution 0):
 
 - ``stack``: 5 soft boxes (0.4 m, linear, k 3e4, friction 0.8) on the ground;
+  ``stack_jittered``: the same with each box set off at random by up to
+  2 mm in x and y (seeded);
 - ``pile``: 16 soft spheres (42-vertex icospheres of radius 0.15 m,
   quadratic, k 3e4, friction 0.6) dropped pole down in two and a half
   layers into a 1 m x 1 m box of four static walls; ``pile_turned``: the
@@ -69,17 +71,22 @@ def _soft(model: str = "quadratic", damping: float = 3.0) -> Material:
     return Material(model=model, stiffness=3e4, beta=0.3, damping=damping)
 
 
-def box_stack(sleep: bool = False) -> Model:
-    """5 soft boxes of 0.4 m stacked on the ground, a 2 x thickness gap between each."""
+def box_stack(sleep: bool = False, seed: int = 1, jitter: float = 0.0) -> Model:
+    """5 soft boxes of 0.4 m stacked on the ground, a 2 x thickness gap between each.
+
+    ``jitter`` [m]: each box is set off by up to that much in x and y, at random (seeded by ``seed``).
+    """
     box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
     b = ModelBuilder()
     b.set_ground(0.0, 0.0, 0.8)
     b.set_collisions(thickness=THICKNESS, restitution=0.0, friction=0.8)
     if sleep:
         b.set_sleep()
+    rng = np.random.default_rng(seed)
     for k in range(5):
+        dx, dy = rng.uniform(-jitter, jitter, 2) if jitter > 0.0 else (0.0, 0.0)
         b.add_object(
-            box.vertices, box.faces, _soft("linear"), position=(0.0, 0.0, 0.2 + k * (0.4 + 2 * THICKNESS))
+            box.vertices, box.faces, _soft("linear"), position=(dx, dy, 0.2 + k * (0.4 + 2 * THICKNESS))
         )
     return b.finalize("cpu")
 
@@ -230,6 +237,7 @@ class Case:
 
 CASES: dict[str, Case] = {
     "stack": Case(lambda seed, sleep: box_stack(sleep)),
+    "stack_jittered": Case(lambda seed, sleep: box_stack(sleep, seed, jitter=0.002), seeded=True),
     "pile": Case(lambda seed, sleep: sphere_pile(seed, sleep), seeded=True),
     "pile_turned": Case(lambda seed, sleep: sphere_pile(seed, sleep, turned=True), seeded=True),
     "pyramid": Case(lambda seed, sleep: sphere_pyramid(sleep)),

@@ -102,9 +102,30 @@ def _assert_still(x1, x2, v):
 
 @pytest.mark.parametrize("substeps", [2, 16])
 def test_stack_of_boxes_comes_to_rest(substeps):
+    _check_stack_at_rest(rest.box_stack(), substeps)
+
+
+def test_jittered_stacks_come_to_rest_at_16_substeps():
+    # Each box set off by up to 2 mm in x and y (shapematch rest: stack_jittered).
+    for seed in (1, 2):
+        _check_stack_at_rest(rest.box_stack(seed=seed, jitter=0.002), 16)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: at 2 substeps 19 of 24 jittered stacks rest in the third second "
+    "(seed 6: 31.7 mm, its upper boxes drifting sideways after a landing that sank them 10-30 mm into "
+    "each other; BENCHMARKS.md, rest stability); issue 5 stays open for it",
+)
+def test_every_jittered_stack_comes_to_rest_at_2_substeps():
+    for seed in range(1, 9):
+        _check_stack_at_rest(rest.box_stack(seed=seed, jitter=0.002), 2)
+
+
+def _check_stack_at_rest(model, substeps: int):
+    """Settles the stack (``shapematch_warp/rest.py``); checks it at rest, still a stack, none sunk in."""
     box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
-    model = rest.box_stack()
-    x1, x2, v, _ = rest.settle_and_watch(model, substeps)
+    x1, x2, v, _ = rest.settle_and_watch(model, substeps, threads=1)
     slices = _slices(model)
     _assert_still(x1, x2, v)
     # Still a stack: each box above the one below, none sunk into another.
