@@ -114,8 +114,8 @@ def test_jittered_stacks_come_to_rest_at_16_substeps():
 @pytest.mark.xfail(
     strict=True,
     reason="known: at 2 substeps 19 of 24 jittered stacks rest in the third second "
-    "(seed 6: 31.7 mm, its upper boxes drifting sideways after a landing that squashed them; "
-    "BENCHMARKS.md, rest stability); issue 5 stays open for it",
+    "(seed 6: 31.7 mm, its soft upper boxes leaning up to 2 degrees after their landing and "
+    "straightening slowly; BENCHMARKS.md, rest stability); issue 5 stays open for it",
 )
 def test_every_jittered_stack_comes_to_rest_at_2_substeps():
     for seed in range(1, 9):
