@@ -192,6 +192,8 @@ def step_kernel(scalar, features: StepFeatures):
     vec2, vec3, vec9, mat33, mat39, mat99, quat = t.vec2, t.vec3, t.vec9, t.mat33, t.mat39, t.mat99, t.quat
     polar = polar_rotation_func(scalar, f.polar, f.polar_iterations)
     static_response, store = static_response_func(scalar, storage, local, f.ground, f.colliders)
+    # Müller's substep bounces off the ground and colliders (a collision substep bounces in its prediction).
+    bounces = (not f.project) and (f.ground or f.colliders)
     nearest_volume_preserving = nearest_volume_preserving_func(scalar)
     squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
 
@@ -441,6 +443,60 @@ def step_kernel(scalar, features: StepFeatures):
         v[i] = st.vec3(vi)
         return xn
 
+    @wp.func
+    def rigid_velocity_from_sums(r: vec3, m: scalar, md: vec3, mv: vec3, mdv: vec3, mdd: mat33):
+        # The object's rigid motion at the start of the substep from its sums about vertex r
+        # (m = Σ m, md = Σ m d, mv = Σ m v, mdv = Σ m d × v, mdd = Σ m d dᵀ, d = x - r):
+        # centre of mass c, its velocity V and the angular velocity W = I⁻¹ L about it (I
+        # regularised by 1e-6 of its trace, as kernels/collide.object_motion_kernel).
+        e = md / m
+        V = mv / m
+        L = mdv - m * wp.cross(e, V)
+        S = mdd - m * wp.outer(e, e)
+        eye = wp.identity(n=3, dtype=scalar)
+        inertia = wp.trace(S) * eye - S
+        inertia += (scalar(1.0e-6) * wp.trace(inertia)) * eye
+        return r + e, V, wp.inverse(inertia) * L
+
+    @wp.func
+    def rigid_velocity(
+        start: int,
+        end: int,
+        x: wp.array(dtype=st.vec3),
+        v: wp.array(dtype=st.vec3),
+        vertex_mass: wp.array(dtype=st.scalar),
+    ):
+        # rigid_velocity_from_sums over the object's vertices, in one pass.
+        r = vec3(x[start])
+        m = scalar(0.0)
+        md = vec3(scalar(0.0))
+        mv = vec3(scalar(0.0))
+        mdv = vec3(scalar(0.0))
+        mdd = mat33(scalar(0.0))
+        for i in range(start, end):
+            mi = scalar(vertex_mass[i])
+            d = vec3(x[i]) - r
+            vi = vec3(v[i])
+            m += mi
+            md += mi * d
+            mv += mi * vi
+            mdv += mi * wp.cross(d, vi)
+            mdd += mi * wp.outer(d, d)
+        return rigid_velocity_from_sums(r, m, md, mv, mdv, mdd)
+
+    @wp.func
+    def vertex_bounce_speed(xi: vec3, c: vec3, V: vec3, W: vec3, keep: scalar, bounce_speed: scalar):
+        # Müller's substep: a vertex bounces off the ground or a collider only where its
+        # object's rigid motion there, keep (V + W x r), is faster than the bounce speed.
+        # Slower, its motion into the surface is the object's wobble, not an impact, and
+        # bounced it fed itself: the resting sphere of scenes/three_shapes.toml
+        # (restitution 0.4) kept vertices at 0.38 m/s at 20 s, and a slowly rolling one
+        # chattered as much. Returns the bounce speed for the vertex (kernels/contact.py).
+        out = bounce_speed
+        if wp.length(keep * (V + wp.cross(W, xi - c))) <= bounce_speed:
+            out = scalar(NO_BOUNCE)
+        return out
+
     @wp.kernel(enable_backward=False, module="unique")
     def shape_match_step(
         # Model:
@@ -590,10 +646,21 @@ def step_kernel(scalar, features: StepFeatures):
             apq = mat33(scalar(0.0))
             apq_sq = mat33(scalar(0.0))
             apq_x = mat33(scalar(0.0))
+            # The rigid motion's sums for the bounce (rigid_velocity_from_sums).
+            b_mv = vec3(scalar(0.0))
+            b_mdv = vec3(scalar(0.0))
+            b_mdd = mat33(scalar(0.0))
             for i in range(start, end):
                 q = vec3(vertex_rest[i])
                 if wp.static(f.plasticity):
                     q = Sp * q
+                if wp.static(bounces):
+                    mi_b = scalar(vertex_mass[i])
+                    d_b = vec3(x[i]) - r
+                    v_b = vec3(v[i])
+                    b_mv += mi_b * v_b
+                    b_mdv += mi_b * wp.cross(d_b, v_b)
+                    b_mdd += mi_b * wp.outer(d_b, d_b)
                 sum_m, sum_mq, sum_md, apq, apq_sq, apq_x = accumulate(
                     scalar(vertex_mass[i]),
                     vec3(x[i]) - r,
@@ -617,7 +684,15 @@ def step_kernel(scalar, features: StepFeatures):
                 diag_centroid[g] = st.vec3(c + org)
             c = c - t0
             frame = TL
+            c_o = vec3(scalar(0.0))
+            V_o = vec3(scalar(0.0))
+            W_o = vec3(scalar(0.0))
+            if wp.static(bounces):
+                c_o, V_o, W_o = rigid_velocity_from_sums(r, sum_m, sum_md, b_mv, b_mdv, b_mdd)
             for i in range(start, end):
+                bounce_o = bounce_speed
+                if wp.static(bounces):
+                    bounce_o = vertex_bounce_speed(vec3(x[i]), c_o, V_o, W_o, keep, bounce_speed)
                 q = vec3(vertex_rest[i])
                 if wp.static(f.plasticity):
                     q = Sp * q
@@ -626,7 +701,7 @@ def step_kernel(scalar, features: StepFeatures):
                 d = (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
                 xn = integrate(
                     i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                    ground_friction, bounce_speed, colliders, org, x, v, x_old, v_extra, static_held,
+                    ground_friction, bounce_o, colliders, org, x, v, x_old, v_extra, static_held,
                     diag_goal,
                 )  # fmt: skip
                 if wp.static(f.collisions):
@@ -689,14 +764,22 @@ def step_kernel(scalar, features: StepFeatures):
                         if wp.static(f.plasticity):
                             q = Sp * q
                         vertex_goal_sum[i] += (c - vec3(x[i])) + goal_offset(q, s, is_quad, TL, TS, TX)
+                c_c = vec3(scalar(0.0))
+                V_c = vec3(scalar(0.0))
+                W_c = vec3(scalar(0.0))
+                if wp.static(bounces):
+                    c_c, V_c, W_c = rigid_velocity(start, end, x, v, vertex_mass)
                 for i in range(start, end):
+                    bounce_c = bounce_speed
+                    if wp.static(bounces):
+                        bounce_c = vertex_bounce_speed(vec3(x[i]), c_c, V_c, W_c, keep, bounce_speed)
                     # The mean of the groups' goals keeps the effective alpha
                     # <= 1 (a sum would not).
                     d = vertex_goal_sum[i] * scalar(vertex_inv_group_count[i])
                     vertex_goal_sum[i] = vec3(scalar(0.0))
                     xn = integrate(
                         i, d, ah, keep, h, hg, vertex_pinned, ground_height, ground_restitution,
-                        ground_friction, bounce_speed, colliders, org, x, v, x_old, v_extra, static_held,
+                        ground_friction, bounce_c, colliders, org, x, v, x_old, v_extra, static_held,
                         diag_goal,
                     )  # fmt: skip
                     if wp.static(f.collisions):

@@ -443,8 +443,30 @@ def goals(obj: RefObject, c: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return obj.q @ transform[:, :3].T + c
 
 
+def vertex_bounce_speeds(
+    obj: RefObject, x: np.ndarray, v: np.ndarray, keep: float, bounce_speed: float
+) -> np.ndarray:
+    """Per vertex: ``bounce_speed`` where the object's rigid motion there is faster, else inf (no bounce).
+
+    The rigid motion is the object's at the start of the substep, keep (V + W x (x - c)): c its centre
+    of mass, V its velocity, W = I⁻¹ L (I about c, regularised by 1e-6 of its trace).
+    """
+    m = obj.m
+    c = m @ x / m.sum()
+    V = m @ v / m.sum()
+    r = x - c
+    L = (m[:, None] * np.cross(r, v - V)).sum(axis=0)
+    inertia = (
+        m[:, None, None] * ((r * r).sum(axis=1)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :])
+    ).sum(axis=0)
+    inertia += 1.0e-6 * np.trace(inertia) * np.eye(3)
+    W = np.linalg.solve(inertia, L)
+    rigid = np.linalg.norm(keep * (V + np.cross(W, r)), axis=1)
+    return np.where(rigid > bounce_speed, bounce_speed, np.inf)
+
+
 def ground_response(
-    x: np.ndarray, v: np.ndarray, ground: tuple[float, float, float], bounce_speed: float, h: float
+    x: np.ndarray, v: np.ndarray, ground: tuple[float, float, float], bounce_speed, h: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ground plane z = height after the update, vertex by vertex.
 
@@ -453,7 +475,7 @@ def ground_response(
     normal velocity change of d / h), never reversing, and the position
     follows the change: x += h (v_t' - v_t). Moving into the plane (v_z < 0):
     the normal velocity is reflected with restitution e, or zeroed when
-    |v_z| <= bounce speed.
+    |v_z| <= bounce speed (a scalar, or one per vertex, see :func:`vertex_bounce_speeds`).
     """
     height, restitution, friction = ground
     x, v = x.copy(), v.copy()
@@ -468,7 +490,7 @@ def ground_response(
         x[i, 2] = height
         vz = v[i, 2]
         if vz < 0.0:
-            vz = -restitution * vz if -vz > bounce_speed else 0.0
+            vz = -restitution * vz if -vz > np.broadcast_to(bounce_speed, len(x))[i] else 0.0
         v[i] = (vt_new[0], vt_new[1], vz)
     return x, v
 
@@ -497,7 +519,9 @@ def step(ref: RefModel, x: np.ndarray, v: np.ndarray, h: float) -> StepResult:
         vn = keep * vk + alpha * (g - xk) / h + h * ref.gravity
         xn = xk + h * vn
         if ref.ground is not None:
-            xn, vn = ground_response(xn, vn, ref.ground, ref.bounce_speed(h), h)
+            xn, vn = ground_response(
+                xn, vn, ref.ground, vertex_bounce_speeds(obj, xk, vk, keep, ref.bounce_speed(h)), h
+            )
         xn[obj.pinned] = xk[obj.pinned]
         vn[obj.pinned] = 0.0
         out.centroid[k], out.apq[k], out.rotation[k], out.transform[k] = c, apq, rot, transform

@@ -235,3 +235,25 @@ def test_a_vertex_pushed_out_earlier_in_the_substep_is_still_held_on_the_surface
     out, held = _held_responses(0.0, 0.0, [0.05, 0.0, 0.0])
     np.testing.assert_allclose(out[1], [0.0, 0.0, -1.0])
     np.testing.assert_allclose(out[3], [0.05, 0.0, 0.0])
+
+
+def test_a_resting_soft_sphere_stops_chattering_on_a_bouncy_ground():
+    # Müller's substep bounces a vertex only where its object's rigid motion is
+    # faster than the bounce speed (kernels/shape_match.py, vertex_bounce_speed).
+    # Every vertex bounced before: a soft sphere set down on ground of
+    # restitution 0.4 kept its contact vertices chattering at 0.37 m/s through
+    # its eighth second (scenes/three_shapes.toml's sphere: 0.38 m/s at 20 s).
+    ball = make_primitive("icosphere", subdivisions=3, radius=0.5)
+    b = ModelBuilder()
+    b.set_ground(0.0, restitution=0.4, friction=0.5)
+    material = Material(model="quadratic", stiffness=2e4, beta=0.5, damping=1.0)
+    b.add_object(ball.vertices, ball.faces, material, position=(0.0, 0.0, 0.5))
+    model = b.finalize("cpu")
+    state = model.state()
+    solver = Solver(model, 1.0 / 480)
+    solver.advance(state, 7 * 480)
+    worst = 0.0
+    for _ in range(8):
+        solver.advance(state, 60)
+        worst = max(worst, float(np.abs(state.v.numpy()).max()))
+    assert worst < 0.05, worst

@@ -307,12 +307,23 @@ def test_batch_covers_every_branch():
     pre = ref.step(ref.RefModel(r.objects, r.gravity, None), x, v, DT)
     vz = pre.v[:, 2]
     hits = free & (pre.x[:, 2] < GROUND.height) & (vz < 0)
-    bounce = hits & (-vz > r.bounce_speed(DT))
+    # A vertex bounces only where its object's rigid motion is faster than the bounce speed.
+    b0 = r.bounce_speed(DT)
+    bs = np.concatenate([
+        ref.vertex_bounce_speeds(o, x[r.slice(k)], v[r.slice(k)], math.exp(-o.damping * DT), b0)
+        for k, o in enumerate(r.objects)
+    ])  # fmt: skip
+    moving = np.isfinite(bs)
+    assert not moving.all(), "every vertex's rigid motion is fast: none kept from bouncing"
+    bounce = hits & moving & (-vz > r.bounce_speed(DT))
+    still = hits & ~moving & (-vz > r.bounce_speed(DT))
     # Coulomb in position form: the push-out depth d is a normal velocity
     # change d / h, which stops tangential speeds up to friction x d / h.
     depth = GROUND.height - pre.x[:, 2]
     stopped = hits & (GROUND.friction * depth / DT >= np.hypot(pre.v[:, 0], pre.v[:, 1]))
     assert bounce.sum() >= 2, "no bounce"
+    assert still.sum() >= 1, "no contact of a still object faster than the bounce speed"
+    assert np.all(res.v[still, 2] >= 0.0) and np.all(res.v[still, 2] <= 1e-12), "a still object bounced"
     assert (hits & ~bounce).sum() >= 2, "no contact slower than the bounce speed"
     assert stopped.sum() >= 1, "friction never stops a vertex"
     assert (hits & ~stopped).sum() >= 1, "friction always stops"
