@@ -56,6 +56,7 @@ import functools
 import warp as wp
 
 from .contact import NO_BOUNCE, collider_struct, static_response_func
+from .rigid import rigid_funcs
 from .sdf import sdf_funcs, triangle_weights_func
 from .types import types_for
 
@@ -858,6 +859,7 @@ def object_motion_kernel(storage, compute, shards: int):
     vec3 = t.vec3
     mat33 = t.mat33
     pair_count = pair_count_func(compute, shards)
+    _add_moments, centre_motion, inertia_inv_of = rigid_funcs(compute)
 
     @wp.kernel(enable_backward=False, module="unique")
     def object_motion(
@@ -881,8 +883,7 @@ def object_motion_kernel(storage, compute, shards: int):
         end = object_vertex_start[o + 1]
         # One pass: the moments about the object's origin, then moved to its
         # centre of mass (positions are offsets near the object in float32
-        # storage, so the shift loses few digits).
-        eye = wp.identity(n=3, dtype=scalar)
+        # storage, so the shift loses few digits; kernels/rigid.py).
         m = scalar(0.0)
         mx = vec3(scalar(0.0))
         p = vec3(scalar(0.0))
@@ -898,17 +899,10 @@ def object_motion_kernel(storage, compute, shards: int):
             L += mi * wp.cross(xi, vi)
             if full != 0:
                 second += mi * wp.outer(xi, xi)
-        c = mx / m
-        V = p / m
-        L = L - m * wp.cross(c, V)  # about the centre of mass
+        c, V, L = centre_motion(m, mx, p, L)  # L about the centre of mass
         Iinv = inertia_inv[o]
         if full != 0:
-            # I = Σ m (|r|² E - r rᵀ) with r = x - c; regularised by 1e-6 of its
-            # trace (only a needle of collinear vertices would need it).
-            S = second - m * wp.outer(c, c)
-            inertia = wp.trace(S) * eye - S
-            inertia += (scalar(1.0e-6) * wp.trace(inertia)) * eye
-            Iinv = wp.inverse(inertia)
+            Iinv = inertia_inv_of(m, c, second)
             if object_inv_mass[o] == scalar(0.0):
                 # Anchored (pinned): the rigid-body impulses neither move nor turn it.
                 Iinv = mat33(scalar(0.0))

@@ -40,6 +40,7 @@ import warp as wp
 
 from .contact import NO_BOUNCE, collider_struct, static_response_func
 from .polar import polar_rotation_func
+from .rigid import rigid_funcs
 from .types import MODEL_LINEAR, MODEL_QUADRATIC, MODEL_RIGID, types_for
 from .volume import nearest_volume_preserving_func
 
@@ -194,6 +195,7 @@ def step_kernel(scalar, features: StepFeatures):
     static_response, store = static_response_func(scalar, storage, local, f.ground, f.colliders)
     # Müller's substep bounces off the ground and colliders (a collision substep bounces in its prediction).
     bounces = (not f.project) and (f.ground or f.colliders)
+    add_moments, centre_motion, inertia_inv = rigid_funcs(scalar)
     nearest_volume_preserving = nearest_volume_preserving_func(scalar)
     squares, cross_terms, join39, block39, quad_lift = quadratic_funcs(scalar)
 
@@ -444,45 +446,12 @@ def step_kernel(scalar, features: StepFeatures):
         return xn
 
     @wp.func
-    def rigid_velocity_from_sums(r: vec3, m: scalar, md: vec3, mv: vec3, mdv: vec3, mdd: mat33):
-        # The object's rigid motion at the start of the substep from its sums about vertex r
-        # (m = Σ m, md = Σ m d, mv = Σ m v, mdv = Σ m d × v, mdd = Σ m d dᵀ, d = x - r):
-        # centre of mass c, its velocity V and the angular velocity W = I⁻¹ L about it (I
-        # regularised by 1e-6 of its trace, as kernels/collide.object_motion_kernel).
-        e = md / m
-        V = mv / m
-        L = mdv - m * wp.cross(e, V)
-        S = mdd - m * wp.outer(e, e)
-        eye = wp.identity(n=3, dtype=scalar)
-        inertia = wp.trace(S) * eye - S
-        inertia += (scalar(1.0e-6) * wp.trace(inertia)) * eye
-        return r + e, V, wp.inverse(inertia) * L
-
-    @wp.func
-    def rigid_velocity(
-        start: int,
-        end: int,
-        x: wp.array(dtype=st.vec3),
-        v: wp.array(dtype=st.vec3),
-        vertex_mass: wp.array(dtype=st.scalar),
-    ):
-        # rigid_velocity_from_sums over the object's vertices, in one pass.
-        r = vec3(x[start])
-        m = scalar(0.0)
-        md = vec3(scalar(0.0))
-        mv = vec3(scalar(0.0))
-        mdv = vec3(scalar(0.0))
-        mdd = mat33(scalar(0.0))
-        for i in range(start, end):
-            mi = scalar(vertex_mass[i])
-            d = vec3(x[i]) - r
-            vi = vec3(v[i])
-            m += mi
-            md += mi * d
-            mv += mi * vi
-            mdv += mi * wp.cross(d, vi)
-            mdd += mi * wp.outer(d, d)
-        return rigid_velocity_from_sums(r, m, md, mv, mdv, mdd)
+    def rigid_velocity(r: vec3, m: scalar, md: vec3, mv: vec3, mdv: vec3, mdd: mat33):
+        # The object's rigid motion at the start of the substep from its moments about
+        # vertex r (kernels/rigid.py): centre of mass c, its velocity V and the angular
+        # velocity W = I⁻¹ L about it.
+        e, V, L = centre_motion(m, md, mv, mdv)
+        return r + e, V, inertia_inv(m, e, mdd) * L
 
     @wp.func
     def vertex_bounce_speed(xi: vec3, c: vec3, V: vec3, W: vec3, keep: scalar, bounce_speed: scalar):
@@ -646,7 +615,7 @@ def step_kernel(scalar, features: StepFeatures):
             apq = mat33(scalar(0.0))
             apq_sq = mat33(scalar(0.0))
             apq_x = mat33(scalar(0.0))
-            # The rigid motion's sums for the bounce (rigid_velocity_from_sums).
+            # The rest of the rigid motion's moments for the bounce (rigid_velocity).
             b_mv = vec3(scalar(0.0))
             b_mdv = vec3(scalar(0.0))
             b_mdd = mat33(scalar(0.0))
@@ -654,16 +623,13 @@ def step_kernel(scalar, features: StepFeatures):
                 q = vec3(vertex_rest[i])
                 if wp.static(f.plasticity):
                     q = Sp * q
+                mi = scalar(vertex_mass[i])
+                di = vec3(x[i]) - r
                 if wp.static(bounces):
-                    mi_b = scalar(vertex_mass[i])
-                    d_b = vec3(x[i]) - r
-                    v_b = vec3(v[i])
-                    b_mv += mi_b * v_b
-                    b_mdv += mi_b * wp.cross(d_b, v_b)
-                    b_mdd += mi_b * wp.outer(d_b, d_b)
+                    b_mv, b_mdv, b_mdd = add_moments(mi, di, vec3(v[i]), b_mv, b_mdv, b_mdd)
                 sum_m, sum_mq, sum_md, apq, apq_sq, apq_x = accumulate(
-                    scalar(vertex_mass[i]),
-                    vec3(x[i]) - r,
+                    mi,
+                    di,
                     q,
                     s,
                     is_quad,
@@ -688,7 +654,7 @@ def step_kernel(scalar, features: StepFeatures):
             V_o = vec3(scalar(0.0))
             W_o = vec3(scalar(0.0))
             if wp.static(bounces):
-                c_o, V_o, W_o = rigid_velocity_from_sums(r, sum_m, sum_md, b_mv, b_mdv, b_mdd)
+                c_o, V_o, W_o = rigid_velocity(r, sum_m, sum_md, b_mv, b_mdv, b_mdd)
             for i in range(start, end):
                 bounce_o = bounce_speed
                 if wp.static(bounces):
@@ -768,7 +734,20 @@ def step_kernel(scalar, features: StepFeatures):
                 V_c = vec3(scalar(0.0))
                 W_c = vec3(scalar(0.0))
                 if wp.static(bounces):
-                    c_c, V_c, W_c = rigid_velocity(start, end, x, v, vertex_mass)
+                    # The moments in a pass of their own (the groups' passes are per group).
+                    r_c = vec3(x[start])
+                    m_c = scalar(0.0)
+                    md_c = vec3(scalar(0.0))
+                    mv_c = vec3(scalar(0.0))
+                    mdv_c = vec3(scalar(0.0))
+                    mdd_c = mat33(scalar(0.0))
+                    for i in range(start, end):
+                        mi = scalar(vertex_mass[i])
+                        di = vec3(x[i]) - r_c
+                        m_c += mi
+                        md_c += mi * di
+                        mv_c, mdv_c, mdd_c = add_moments(mi, di, vec3(v[i]), mv_c, mdv_c, mdd_c)
+                    c_c, V_c, W_c = rigid_velocity(r_c, m_c, md_c, mv_c, mdv_c, mdd_c)
                 for i in range(start, end):
                     bounce_c = bounce_speed
                     if wp.static(bounces):

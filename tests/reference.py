@@ -479,6 +479,7 @@ def ground_response(
     """
     height, restitution, friction = ground
     x, v = x.copy(), v.copy()
+    bounce_speed = np.broadcast_to(bounce_speed, len(x))
     for i in range(len(x)):
         depth = height - x[i, 2]
         if depth <= 0.0:
@@ -490,7 +491,7 @@ def ground_response(
         x[i, 2] = height
         vz = v[i, 2]
         if vz < 0.0:
-            vz = -restitution * vz if -vz > np.broadcast_to(bounce_speed, len(x))[i] else 0.0
+            vz = -restitution * vz if -vz > bounce_speed[i] else 0.0
         v[i] = (vt_new[0], vt_new[1], vz)
     return x, v
 

@@ -315,8 +315,8 @@ def test_batch_covers_every_branch():
     ])  # fmt: skip
     moving = np.isfinite(bs)
     assert not moving.all(), "every vertex's rigid motion is fast: none kept from bouncing"
-    bounce = hits & moving & (-vz > r.bounce_speed(DT))
-    still = hits & ~moving & (-vz > r.bounce_speed(DT))
+    bounce = hits & moving & (-vz > b0)
+    still = hits & ~moving & (-vz > b0)
     # Coulomb in position form: the push-out depth d is a normal velocity
     # change d / h, which stops tangential speeds up to friction x d / h.
     depth = GROUND.height - pre.x[:, 2]
