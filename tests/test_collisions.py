@@ -115,17 +115,32 @@ def test_jittered_stacks_come_to_rest_at_16_substeps():
     strict=True,
     reason="known: at 2 substeps 19 of 24 jittered stacks rest in the third second "
     "(seed 6: 31.7 mm, its soft upper boxes leaning up to 2 degrees after their landing and "
-    "straightening slowly; BENCHMARKS.md, rest stability); issue 5 stays open for it",
+    "straightening slowly; BENCHMARKS.md, rest stability): the contact solver alone; with [sleep] "
+    "all 8 rest (test_every_jittered_stack_sleeps_at_rest)",
 )
 def test_every_jittered_stack_comes_to_rest_at_2_substeps():
     for seed in range(1, 9):
         _check_stack_at_rest(rest.box_stack(seed=seed, jitter=0.002), 2)
 
 
+@pytest.mark.parametrize("substeps", [2, 16])
+def test_every_jittered_stack_sleeps_at_rest(substeps):
+    # The same 8 stacks with [sleep] (kernels/sleep.py, the defaults): every box
+    # still within 10 mm for half a second sleeps, so each stack rests, seed 6
+    # at 2 substeps too, and stays a stack (measured: all asleep at 3 s, creep
+    # 0.0 mm in the third second in all 16 runs).
+    for seed in range(1, 9):
+        state = _check_stack_at_rest(rest.box_stack(sleep=True, seed=seed, jitter=0.002), substeps)
+        assert state.sleeping().all(), (seed, state.sleeping())
+
+
 def _check_stack_at_rest(model, substeps: int):
-    """Settles the stack (``shapematch_warp/rest.py``); checks it at rest, still a stack, none sunk in."""
+    """Settles the stack (``shapematch_warp/rest.py``); checks it at rest, still a stack, none sunk in.
+
+    Returns the state at 3 s.
+    """
     box = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
-    x1, x2, v, _ = rest.settle_and_watch(model, substeps, threads=1)
+    x1, x2, v, state = rest.settle_and_watch(model, substeps, threads=1)
     slices = _slices(model)
     _assert_still(x1, x2, v)
     # Still a stack: each box above the one below, none sunk into another.
@@ -133,6 +148,7 @@ def _check_stack_at_rest(model, substeps: int):
     assert all(b > a + 0.3 for a, b in itertools.pairwise(tops)), tops
     for a in range(4):
         assert penetration_depths(x2[slices[a + 1]], x2[slices[a]], box.faces).max() <= THICKNESS
+    return state
 
 
 @pytest.mark.parametrize("substeps", [2, 16])
@@ -171,7 +187,7 @@ def test_ball_on_a_pinned_slab_rolls_only_beyond_its_tipping_angle(substeps):
 _ROCKS_ON_THE_GROUND = pytest.mark.xfail(
     strict=True,
     reason="known: the ground holds only the touching vertices, and an undamped sphere rocks on it "
-    "(4.1 / 3.5 mm in the third second at 2 / 16 substeps, vmax 0.017 m/s); issue 5 stays open for it",
+    "(4.1 / 3.5 mm in the third second at 2 / 16 substeps, vmax 0.017 m/s; README, known limitations)",
 )
 
 
@@ -210,7 +226,8 @@ def test_pile_of_spheres_comes_to_rest(substeps):
 @pytest.mark.xfail(
     strict=True,
     reason="known: at 2 substeps 5 of 8 drops of the pile rest in the third second "
-    "(1.2-9.7 mm, shapematch rest; 80% over 256 drops); issue 5 stays open for it",
+    "(1.2-9.7 mm, shapematch rest; 80% over 256 drops): the contact solver alone; with [sleep] "
+    "every drop rests (test_every_drop_of_the_pile_sleeps_at_rest)",
 )
 def test_every_drop_of_the_pile_comes_to_rest_at_2_substeps():
     # Seeds 1-8 of the pile above (jittered drop points), each within both limits.
@@ -218,12 +235,17 @@ def test_every_drop_of_the_pile_comes_to_rest_at_2_substeps():
         _check_pile_at_rest(rest.sphere_pile(seed), 2)
 
 
+@pytest.mark.parametrize("turned", [False, True], ids=["pole_down", "turned"])
 @pytest.mark.parametrize("substeps", [2, 16])
-def test_pile_of_spheres_sleeps_at_rest(substeps):
-    # The same pile with [sleep] (kernels/sleep.py): every sphere that stays within
-    # 10 mm for half a second sleeps, and the pile rests at 2 substeps as well.
-    state = _check_pile_at_rest(rest.sphere_pile(sleep=True), substeps)
-    assert state.sleeping().all(), state.sleeping()
+def test_every_drop_of_the_pile_sleeps_at_rest(substeps, turned):
+    # The same 8 drops of each pile with [sleep] (kernels/sleep.py, the defaults):
+    # every sphere that stays within 10 mm for half a second sleeps, and every
+    # drop rests at 2 substeps as well, apart and inside its box (measured: all
+    # asleep at 3 s in all 32 runs, creep 0.0-2.3 mm in the third second while
+    # the last spheres fell asleep).
+    for seed in range(1, 9):
+        state = _check_pile_at_rest(rest.sphere_pile(seed, sleep=True, turned=turned), substeps)
+        assert state.sleeping().all(), (seed, state.sleeping())
 
 
 def _check_pile_at_rest(model, substeps: int):
