@@ -334,7 +334,12 @@ def main(argv: list[str] | None = None) -> int:
 
         argv.remove("--pile")
         return pile_main(argv)
-    p = argparse.ArgumentParser(prog="shapematch bench", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="shapematch bench",
+        description=__doc__.split("\n")[0],
+        epilog="--pile: the collision benchmark instead (piles of 100 to 10 000 objects; "
+        "see shapematch bench --pile --help)",
+    )
     p.add_argument("--device", type=device, default=None, help="Warp device (default: Warp's default)")
     p.add_argument(
         "--objects", type=int_at_least(1), default=None, help="override the object count of every row"
