@@ -443,6 +443,13 @@ def goals(obj: RefObject, c: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return obj.q @ transform[:, :3].T + c
 
 
+def inertia_about(m: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Inertia tensor Σ m (|r|² E - r rᵀ) [kg m²] of point masses ``m`` at offsets ``r`` from a point."""
+    return (
+        m[:, None, None] * ((r * r).sum(axis=1)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :])
+    ).sum(axis=0)
+
+
 def vertex_bounce_speeds(
     obj: RefObject, x: np.ndarray, v: np.ndarray, keep: float, bounce_speed: float
 ) -> np.ndarray:
@@ -456,9 +463,7 @@ def vertex_bounce_speeds(
     V = m @ v / m.sum()
     r = x - c
     L = (m[:, None] * np.cross(r, v - V)).sum(axis=0)
-    inertia = (
-        m[:, None, None] * ((r * r).sum(axis=1)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :])
-    ).sum(axis=0)
+    inertia = inertia_about(m, r)
     inertia += 1.0e-6 * np.trace(inertia) * np.eye(3)
     W = np.linalg.solve(inertia, L)
     rigid = np.linalg.norm(keep * (V + np.cross(W, r)), axis=1)

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import reference as ref
 import warp as wp
 from penetration import penetration_depths
 
@@ -496,10 +497,7 @@ def test_object_motion_matches_numpy(precision):
     c = m @ x / m.sum()
     V, w = np.array([0.3, -1.2, 2.0]), np.array([4.0, -1.5, 0.7])
     state.v.assign((V + np.cross(w, x - c)).astype(state.v.numpy().dtype))
-    r = x - c
-    inertia = np.einsum(
-        "i,ijk->jk", m, np.einsum("ij,ij->i", r, r)[:, None, None] * np.eye(3) - r[:, :, None] * r[:, None, :]
-    )
+    inertia = ref.inertia_about(m, x - c)
 
     kernel = object_motion_kernel(model.scalar, wp.float64, 1)
     out = [wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d),
