@@ -35,9 +35,10 @@ import numpy as np
 import warp as wp
 
 from .args import device, int_at_least
-from .builder import Clusters, Material, ModelBuilder, quad_coords
+from .builder import Clusters, Material, ModelBuilder
 from .kernels.stream import stream_kernel
 from .meshes import make_primitive
+from .rest_shape import quad_coords
 from .solver import Solver
 
 
