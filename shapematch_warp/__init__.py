@@ -15,7 +15,8 @@ from .builder import Clusters, Material, ModelBuilder, Plasticity
 from .errors import OutputError, SceneError, ShapematchError, SimulationError
 from .model import Ground, Model, State
 from .run import RunSummary, run_scene
-from .scene import Scene, load_scene, parse_scene
+from .scene import Scene
+from .scene_file import load_scene, parse_scene
 from .solver import Diagnostics, Solver
 from .usd import UsdAnimationWriter
 

@@ -129,7 +129,7 @@ def _register_run(subparsers) -> None:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from .run import check_output_path, default_output_path, run_scene
-    from .scene import load_scene
+    from .scene_file import load_scene
 
     scene = load_scene(args.scene)
     output = None

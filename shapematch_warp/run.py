@@ -26,7 +26,8 @@ import numpy as np
 
 from .errors import OutputError, SimulationError
 from .quality import apply_quality
-from .scene import Scene, load_scene
+from .scene import Scene
+from .scene_file import load_scene
 
 __all__ = ["RunSummary", "check_output_path", "default_output_path", "run_scene"]
 

@@ -47,7 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from .args import device, int_at_least, number_above, number_at_least
-from .scene import Scene, load_scene
+from .scene import Scene
+from .scene_file import load_scene
 
 __all__ = [
     "ARITHMETIC",

@@ -14,7 +14,7 @@ import pytest
 from shapematch_warp import solver as solver_module
 from shapematch_warp.cli import ProgressBar, build_parser, main
 from shapematch_warp.run import run_scene
-from shapematch_warp.scene import load_scene
+from shapematch_warp.scene_file import load_scene
 
 SCENE = """
 [simulation]

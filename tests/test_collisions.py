@@ -11,7 +11,7 @@ from penetration import penetration_depths
 
 from shapematch_warp import Material, ModelBuilder, Solver, rest
 from shapematch_warp.meshes import make_primitive
-from shapematch_warp.scene import parse_scene
+from shapematch_warp.scene_file import parse_scene
 
 wp.config.log_level = wp.LOG_WARNING
 

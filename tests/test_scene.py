@@ -10,13 +10,8 @@ import trimesh
 
 from shapematch_warp.builder import Clusters, ModelBuilder, Plasticity
 from shapematch_warp.errors import SceneError
-from shapematch_warp.scene import (
-    DEFAULT_STIFFNESS,
-    GroundSettings,
-    SimulationSettings,
-    load_scene,
-    parse_scene,
-)
+from shapematch_warp.scene import DEFAULT_STIFFNESS, GroundSettings, SimulationSettings
+from shapematch_warp.scene_file import load_scene, parse_scene
 
 BOX = '[[objects]]\nmesh = { primitive = "box" }\n'
 

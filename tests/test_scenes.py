@@ -15,7 +15,7 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from shapematch_warp.run import run_scene
-from shapematch_warp.scene import load_scene
+from shapematch_warp.scene_file import load_scene
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 

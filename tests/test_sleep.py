@@ -96,7 +96,7 @@ def test_run_summary_counts_the_sleeping_objects(tmp_path):
     # A scene with [sleep]: a box that starts at rest on the ground is asleep
     # after a second, and the run's summary line says so; without [sleep], no count.
     from shapematch_warp.run import run_scene
-    from shapematch_warp.scene import parse_scene
+    from shapematch_warp.scene_file import parse_scene
 
     text = """
         [simulation]

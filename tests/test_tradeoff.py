@@ -12,7 +12,7 @@ from shapematch_warp import tradeoff
 from shapematch_warp.cli import main as cli_main
 from shapematch_warp.quality import QUALITY_PRESETS, apply_quality, preset_substeps
 from shapematch_warp.run import run_scene
-from shapematch_warp.scene import parse_scene
+from shapematch_warp.scene_file import parse_scene
 
 SCENE = """
 [simulation]
