@@ -45,6 +45,20 @@ class Types:
     quat: type
 
 
+def compute_scalar(storage, accumulate64: bool):
+    """Scalar type of a kernel's arithmetic: float64 where float32 storage is computed in float64."""
+    return wp.float64 if accumulate64 else storage
+
+
+def restricted(features, *names: str):
+    """``features`` (a frozen dataclass) with every field but ``names`` at its default.
+
+    A kernel factory that reads only ``names`` caches on this, so that scenes
+    differing in other features share one compiled variant.
+    """
+    return type(features)(**{name: getattr(features, name) for name in names})
+
+
 @functools.cache
 def types_for(scalar) -> Types:
     """Returns the :class:`Types` of the precision ``scalar`` (``wp.float32`` or ``wp.float64``)."""

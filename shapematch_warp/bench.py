@@ -1,6 +1,6 @@
 """Throughput benchmark: vertex-steps per second of the solver, against baselines.
 
-Run as ``shapematch bench`` or ``python tools/bench.py``. Every row is
+Run as ``shapematch bench``. Every row is
 measured in one process against two baselines run alternately with it
 (machines here are noisy, so ratios are the figures to compare):
 
@@ -171,7 +171,7 @@ def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str,
     model = build_icospheres(row.objects, subdiv, row.model, clusters=row.clusters)
     dt = 1.0 / (60 * substeps)
     solver = Solver(model, dt, polar=polar, threads=threads)
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     stream = stream_kernel(model.scalar)
     starts = model.host_object_vertex_start
     stream_launches = [
@@ -188,7 +188,7 @@ def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str,
             ],
             record_cmd=True,
         )
-        for first, count in solver.shards
+        for first, count, _index in solver.shards
     ]
     stream_graphs = []
     for launch in stream_launches:
@@ -198,7 +198,7 @@ def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str,
         stream_graphs.append(cap.graph)
 
     def run_solver():
-        solver.advance(state, substeps)
+        solver.advance(state, substeps, contacts)
 
     def run_stream():
         solver._run_shards(wp.capture_launch, stream_graphs)
@@ -275,9 +275,9 @@ def measure_features(
     runs = []
     for model in models:
         solver = Solver(model, dt, polar=polar, threads=threads)
-        state = model.state()
-        solver.advance(state, substeps)  # capture the graph and warm up
-        runs.append((solver, state, model))
+        state, contacts = model.state(), model.contacts()
+        solver.advance(state, substeps, contacts)  # capture the graph and warm up
+        runs.append((solver, state, contacts, model))
     f0, f1, f2 = (r[0].features for r in runs)
     assert not (f0.ground or f0.colliders or f0.pins or f0.clusters or f0.plasticity or f0.collisions)
     assert f1.ground and f1.colliders and f1.pins and f1.clusters and f1.plasticity and not f1.collisions
@@ -285,11 +285,13 @@ def measure_features(
     vs = bare_model.vertex_count * substeps
     rates = [[], [], []]
     for _ in range(3):  # alternate, so that all see the same machine load
-        for k, (solver, state, model) in enumerate(runs):
+        for k, (solver, state, contacts, model) in enumerate(runs):
             state.assign(model.state())
-            rates[k].append(_best_rate(lambda s=solver, st=state: s.advance(st, substeps), vs, repeats))
+            rates[k].append(
+                _best_rate(lambda s=solver, st=state, c=contacts: s.advance(st, substeps, c), vs, repeats)
+            )
     row.bare, row.all_features, row.with_collisions = (max(r) for r in rates)
-    for solver, _, _ in runs:
+    for solver, *_ in runs:
         solver.close()
     return row
 
@@ -328,18 +330,13 @@ def format_table(rows: list[Row]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Runs the benchmark and prints a Markdown table (``--pile``: the collision benchmark)."""
+    """Runs the benchmark and prints a Markdown table."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if "--pile" in argv:
-        from .bench_pile import main as pile_main
-
-        argv.remove("--pile")
-        return pile_main(argv)
     p = argparse.ArgumentParser(
         prog="shapematch bench",
         description=__doc__.split("\n")[0],
-        epilog="--pile: the collision benchmark instead (piles of 100 to 10 000 objects; "
-        "see shapematch bench --pile --help)",
+        epilog="The cost of object-object contact is measured by python -m tools.pile (piles of 100 to "
+        "10 000 objects).",
     )
     p.add_argument("--device", type=device, default=None, help="Warp device (default: Warp's default)")
     p.add_argument(

@@ -17,7 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .kernels.contact import COLLIDER_BOX, COLLIDER_MESH, COLLIDER_PLANE, COLLIDER_SPHERE, collider_struct
+from .kernels.static_contact import (
+    COLLIDER_BOX,
+    COLLIDER_MESH,
+    COLLIDER_PLANE,
+    COLLIDER_SPHERE,
+    collider_struct,
+)
 from .kernels.types import MODEL_NAMES, MODEL_QUADRATIC, types_for
 from .model import Collider, Collisions, Ground, Model, Sleep
 from .rest_shape import RestShape, rest_shape

@@ -4,7 +4,9 @@ Subcommands:
     run SCENE.toml        simulate a scene file and write a USD animation.
     bench                 throughput benchmark (shapematch_warp.bench).
     tradeoff [SCENE...]   speed against accuracy of the solver knobs (shapematch_warp.tradeoff).
-    rest                  whether resting contacts stay at rest (shapematch_warp.rest).
+
+Developer studies (rest stability, the extremes matrix, the pile benchmark)
+are tools, run as ``python -m tools.NAME`` from the repository root.
 
 Adding a subcommand: either write ``_register_NAME(subparsers)`` that adds its
 parser with ``set_defaults(handler=...)`` (the handler takes the parsed
@@ -37,7 +39,6 @@ PROG = "shapematch"
 _DELEGATED: dict[str, tuple[str, str]] = {
     "bench": ("shapematch_warp.bench", "throughput benchmark (vertex-steps/s) against baselines"),
     "tradeoff": ("shapematch_warp.tradeoff", "measure speed against accuracy of every solver knob"),
-    "rest": ("shapematch_warp.rest", "measure whether resting contacts stay at rest (stack, pile, slopes)"),
 }
 
 

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .kernels.types import MODEL_LINEAR, MODEL_QUADRATIC, types_for
+from .kernels.collide import IMPULSE_FIELDS, make_impulses
+from .kernels.types import MODEL_LINEAR, MODEL_QUADRATIC, compute_scalar, types_for
 
 
 @dataclass
@@ -48,11 +49,9 @@ class Collisions:
             stiff boxes rest at 2 substeps per frame.
         max_push_speed: the most a contact pass pushes a vertex out, as a
             speed [m/s]: depth <= max_push_speed x h per pass (a push is
-            motion of the substep, so its depth / h becomes velocity).
-            Deeper contacts come out over the next passes. Without it, soft
-            objects that sink deep into each other are shot apart: a pile of
-            16 spheres of stiffness 300 reached 1330 m/s (see
-            ``kernels/collide.py``).
+            motion of the substep, so its depth / h becomes velocity; soft
+            objects that sink deep into each other would be shot apart).
+            Deeper contacts come out over the next passes.
     """
 
     thickness: float = 0.01
@@ -91,7 +90,7 @@ class Collider:
 
     Attributes:
         name: prim name in the USD output.
-        kind: ``kernels.contact.COLLIDER_*`` (plane, sphere, box, mesh).
+        kind: ``kernels.static_contact.COLLIDER_*`` (plane, sphere, box, mesh).
         position: plane point, sphere or box centre [m] (zero for meshes).
         rotation: world from local; a plane's normal is its +Z.
         size: sphere radius in x, box half extents, mesh search distance in x [m].
@@ -146,7 +145,7 @@ class Model:
         vertex_inv_group_count: 1 / number of groups of each vertex, shape [V] (size 1 without clusters).
 
     Static colliders: ``colliders`` (the kernel's struct, see
-    ``kernels.contact.collider_struct``), ``collider_specs`` (a
+    ``kernels.static_contact.collider_struct``), ``collider_specs`` (a
     :class:`Collider` each, for output) and ``collider_meshes`` (the
     ``wp.Mesh`` objects the struct refers to, kept alive here).
 
@@ -243,6 +242,39 @@ class Model:
         """True if any object uses the quadratic model."""
         return bool(np.any(self.host_object_model == MODEL_QUADRATIC))
 
+    def contacts(self, accumulate64: bool = True) -> Contacts:
+        """Returns new :class:`Contacts` for a State of this model (nothing in contact yet).
+
+        Args:
+            accumulate64: as the :class:`~shapematch_warp.solver.Solver` that steps them
+                (the impulses are in the precision of its arithmetic).
+        """
+        compute = compute_scalar(self.scalar, bool(accumulate64) and self.scalar == wp.float32)
+        st = types_for(self.scalar)
+        n = self.object_count if self.collisions is not None else 1
+        with wp.ScopedDevice(self.device):
+            if self.collisions is not None:
+                starts = self.host_object_vertex_start
+                x0 = self.initial_positions
+                lower = wp.array(np.minimum.reduceat(x0, starts[:-1], axis=0), dtype=wp.vec3f)
+                upper = wp.array(np.maximum.reduceat(x0, starts[:-1], axis=0), dtype=wp.vec3f)
+                impulses = make_impulses(compute, self.vertex_count, self.object_count)
+                bvh = wp.Bvh(lower, upper)
+            else:
+                lower = wp.zeros(1, dtype=wp.vec3f)
+                upper = wp.zeros(1, dtype=wp.vec3f)
+                impulses = make_impulses(compute, 1, 1)
+                bvh = None
+            return Contacts(
+                object_lower=lower,
+                object_upper=upper,
+                object_center=wp.zeros(n, dtype=st.vec3),
+                object_frame=wp.zeros(n, dtype=st.mat33),
+                impulses=impulses,
+                bvh=bvh,
+                compute=compute,
+            )
+
     def state(self) -> State:
         """Returns a new State at the model's initial positions and velocities."""
         t = types_for(self.scalar)
@@ -331,3 +363,46 @@ class State:
         self.asleep.assign(other.asleep)
         self.still_time.assign(other.still_time)
         self.still_from.assign(other.still_from)
+
+
+@dataclass
+class Contacts:
+    """Object-object contact state that lasts from one substep to the next.
+
+    Made for a :class:`State` by :meth:`Model.contacts` and passed with it to
+    ``Solver.step`` and ``Solver.advance``. Like the State it is the solver's
+    input and output, never kept inside a solver: copy both
+    (:meth:`State.assign`, :meth:`assign`) to save a run, and step them with
+    any solver of the model to resume it. Without ``[collisions]`` it holds
+    placeholders of size 1.
+
+    Attributes:
+        object_lower, object_upper: each object's world bounds after its last
+            projection [m], shape [O], vec3f (a sleeping object keeps its last).
+        object_center: each object's centre of mass after its last projection [m],
+            relative to its origin (``State.origin``), shape [O].
+        object_frame: each object's linear goal map of its last projection (a
+            clustered object's: its first group's rotation), rest frame to world,
+            shape [O], mat33.
+        impulses: the pairs' accumulated rigid-body impulses, warm starts and
+            static-friction anchors, per vertex (``kernels.collide.impulse_struct``).
+        bvh: the broad phase's ``wp.Bvh`` over the bounds (None without collisions).
+        compute: scalar type of the impulses (the solver's arithmetic).
+    """
+
+    object_lower: wp.array
+    object_upper: wp.array
+    object_center: wp.array
+    object_frame: wp.array
+    impulses: object
+    bvh: wp.Bvh | None
+    compute: type
+
+    def assign(self, other: Contacts) -> None:
+        """Copies ``other`` into these contacts (no allocation)."""
+        for name in ("object_lower", "object_upper", "object_center", "object_frame"):
+            getattr(self, name).assign(getattr(other, name))
+        for name in IMPULSE_FIELDS:
+            getattr(self.impulses, name).assign(getattr(other.impulses, name))
+        if self.bvh is not None:
+            self.bvh.refit()

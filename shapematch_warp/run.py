@@ -190,7 +190,7 @@ def run_scene(
     build_seconds = time.perf_counter() - start
     simulate_seconds = 0.0
     try:
-        state = model.state()
+        state, contacts = model.state(), model.contacts(solver_kwargs.get("accumulate64", True))
         writer = None
         if write:
             try:
@@ -214,7 +214,7 @@ def run_scene(
                 progress(0, frames)
             for frame in range(1, frames + 1):
                 t = time.perf_counter()
-                solver.advance(state, sim.substeps)
+                solver.advance(state, sim.substeps, contacts)
                 if writer is not None:
                     x = state.positions()  # waits for the device, so the timing is honest
                     simulate_seconds += time.perf_counter() - t
@@ -270,7 +270,7 @@ def collider_display_mesh(collider, half_size: float) -> tuple[np.ndarray, np.nd
 
     A plane is drawn as a square of half edge ``half_size`` [m] about its point.
     """
-    from .kernels.contact import COLLIDER_BOX, COLLIDER_PLANE, COLLIDER_SPHERE
+    from .kernels.static_contact import COLLIDER_BOX, COLLIDER_PLANE, COLLIDER_SPHERE
     from .meshes import make_primitive
 
     if collider.kind == COLLIDER_PLANE:

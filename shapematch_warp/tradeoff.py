@@ -293,13 +293,13 @@ def simulate(
     model = sc.build(device=device, precision=knobs.precision)
     solver = sc.make_solver(model, threads=threads, accumulate64=knobs.accumulate64)
     try:
-        state = model.state()
+        state, contacts = model.state(), model.contacts(knobs.accumulate64)
         x = np.empty((frames + 1, model.vertex_count, 3))
         x[0] = state.positions()
         seconds = np.empty(frames)
         for f in range(1, frames + 1):
             t = time.perf_counter()
-            solver.advance(state, knobs.substeps)
+            solver.advance(state, knobs.substeps, contacts)
             wp.synchronize_device(model.device)
             seconds[f - 1] = time.perf_counter() - t
             x[f] = state.positions()

@@ -123,11 +123,11 @@ def _fail_on_second_advance(monkeypatch, exc):
     calls = []
     original = solver_module.Solver.advance
 
-    def advance(self, state, substeps):
+    def advance(self, state, substeps, contacts=None):
         calls.append(1)
         if len(calls) == 2:
             raise exc
-        original(self, state, substeps)
+        original(self, state, substeps, contacts)
 
     monkeypatch.setattr(solver_module.Solver, "advance", advance)
 
@@ -147,7 +147,7 @@ def test_interrupt_exits_130_and_removes_the_partial_file(tmp_path, scene_file, 
 
 
 def test_diverged_simulation_exits_1_without_file(tmp_path, scene_file, monkeypatch, capsys):
-    def explode(self, state, substeps):
+    def explode(self, state, substeps, contacts=None):
         state.x.fill_(float("nan"))
 
     monkeypatch.setattr(solver_module.Solver, "advance", explode)

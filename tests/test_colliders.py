@@ -74,11 +74,11 @@ def _drop_onto(add_collider, inside):
         b.add_object(ball.vertices, ball.faces, Material(model="quadratic", stiffness=2e4, damping=1.0),
                      position=(0.3 * (k - 1), 0.1 * k, 1.5 + 0.6 * k), velocity=(0.0, 0.0, -3.0))  # fmt: skip
     model = b.finalize("cpu")
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     solver = Solver(model, H)
     deepest = 0.0
     for _ in range(120):
-        solver.advance(state, 8)
+        solver.advance(state, 8, contacts)
         x = state.positions()
         assert np.all(np.isfinite(x))
         deepest = max(deepest, float(inside(x).max()))
@@ -135,18 +135,18 @@ def test_a_wall_standing_on_the_ground_has_no_seam_at_its_foot():
     wall = model.collider_specs[0]
     np.testing.assert_array_equal(wall.position, [1.0, 0.0, 0.5])
     np.testing.assert_array_equal(wall.size, [0.1, 1.0, 0.5])
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     solver = Solver(model, 1.0 / 960, threads=1)
     deepest = 0.0
     for _ in range(60):  # 1 s
-        solver.advance(state, 16)
+        solver.advance(state, 16, contacts)
         deepest = max(deepest, state.positions()[:, 0].max() - 0.9)
     assert deepest <= 0.01, deepest
 
 
 def test_only_upright_boxes_on_the_ground_are_extended():
     from shapematch_warp.builder import _below_ground
-    from shapematch_warp.kernels.contact import COLLIDER_BOX
+    from shapematch_warp.kernels.static_contact import COLLIDER_BOX
     from shapematch_warp.model import Collider, Ground
 
     def box(center, half, rotation=None):
@@ -177,7 +177,7 @@ def _held_responses(first_z, second_z, second_v, friction=0.5, h=0.01):
 
     Returns (x, v, held) after each, float64, ground at z = 0.
     """
-    from shapematch_warp.kernels.contact import collider_struct, static_response_func
+    from shapematch_warp.kernels.static_contact import collider_struct, static_response_func
 
     vec2, vec3 = wp.vec2d, wp.vec3d
     respond, _store = static_response_func(wp.float64, wp.float64, False, True, False)
@@ -249,11 +249,11 @@ def test_a_resting_soft_sphere_stops_chattering_on_a_bouncy_ground():
     material = Material(model="quadratic", stiffness=2e4, beta=0.5, damping=1.0)
     b.add_object(ball.vertices, ball.faces, material, position=(0.0, 0.0, 0.5))
     model = b.finalize("cpu")
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     solver = Solver(model, 1.0 / 480)
-    solver.advance(state, 7 * 480)
+    solver.advance(state, 7 * 480, contacts)
     worst = 0.0
     for _ in range(8):
-        solver.advance(state, 60)
+        solver.advance(state, 60, contacts)
         worst = max(worst, float(np.abs(state.v.numpy()).max()))
     assert worst < 0.05, worst

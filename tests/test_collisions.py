@@ -9,9 +9,10 @@ import reference as ref
 import warp as wp
 from penetration import penetration_depths
 
-from shapematch_warp import Material, ModelBuilder, Solver, rest
+from shapematch_warp import Material, ModelBuilder, Solver
 from shapematch_warp.meshes import make_primitive
 from shapematch_warp.scene_file import parse_scene
+from tools import rest
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -33,13 +34,13 @@ def test_head_on_spheres_do_not_interpenetrate_and_keep_momentum(substeps):
         b.add_object(ball.vertices, ball.faces, Material(model="quadratic", stiffness=2e4, beta=0.3),
                      position=(0.7 * sign, 0.0, 1.0), velocity=(-10.0 * sign, 0.0, 0.0))  # fmt: skip
     model = b.finalize("cpu")
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     solver = Solver(model, 1.0 / (60 * substeps))
     sa, sb = _slices(model)
     m = model.vertex_mass.numpy().astype(np.float64)
     worst = 0.0
     for _ in range(30 * substeps):  # 0.5 s
-        solver.step(state)
+        solver.step(state, contacts)
         x = state.positions()
         worst = max(
             worst,
@@ -70,13 +71,13 @@ def test_pile_stays_apart_at_every_frame():
     assert 30 <= len(scene.objects) <= 60
     model = scene.build(device="cpu")
     solver = scene.make_solver(model)
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     slices = _slices(model)
     faces = model.object_faces
     boxes = [(c.position, c.size) for c in model.collider_specs]
     worst_share = 0.0
     for _frame in range(120):  # 2 s
-        solver.advance(state, scene.simulation.substeps)
+        solver.advance(state, scene.simulation.substeps, contacts)
         x = state.positions()
         assert np.all(np.isfinite(x))
         deep = np.zeros(len(x), bool)
@@ -279,12 +280,12 @@ def test_projections_do_not_stiffen_the_material():
         b.set_collisions(thickness=THICKNESS, iterations=iterations)
         b.add_object(box.vertices, box.faces, Material(model="linear", stiffness=3e4, beta=0.3, damping=0.0))
         model = b.finalize("cpu", precision="float64")
-        state = model.state()
+        state, contacts = model.state(), model.contacts()
         state.set_positions(state.positions() * np.array([1.3, 1.0, 1.0]))
         solver = Solver(model, 1.0 / 480)
         out = []
         for _ in range(40):
-            solver.step(state)
+            solver.step(state, contacts)
             out.append(state.positions()[:, 0].max())
         return np.array(out)
 
@@ -320,12 +321,12 @@ def test_pinned_object_holds_what_rests_on_it():
     # (> tan 20 degrees) stays put.
     model, normal = _box_on_pinned_slab(np.radians(20.0))
     slab_x, box_x = _slices(model)
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     x0 = state.positions()
     solver = Solver(model, 1.0 / 120)
-    solver.advance(state, 120)  # 1 s to settle
+    solver.advance(state, 120, contacts)  # 1 s to settle
     x1 = state.positions()
-    solver.advance(state, 120)  # 1 s more
+    solver.advance(state, 120, contacts)  # 1 s more
     x2 = state.positions()
     assert np.array_equal(x2[slab_x], x0[slab_x])
     # Resting on the slab, not through it, and not sliding (measured: 0.2 mm in the second second).
@@ -353,12 +354,12 @@ def _landing_on_a_shared_slab(others: int) -> np.ndarray:
         position = (0.4 * (k + 1), 0.0, height + 0.9 * THICKNESS)
         b.add_object(ball.vertices, ball.faces, rigid, position=position, rotation=tuple(q))
     model = b.finalize("cpu")
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     solver = Solver(model, 1.0 / 120, threads=1)
     landing = _slices(model)[1]
     out = []
     for _ in range(3):
-        solver.step(state)
+        solver.step(state, contacts)
         out.append(state.v.numpy()[landing].astype(np.float64).mean(0))
     return np.array(out)
 
@@ -389,10 +390,11 @@ def test_contact_impulses_carry_a_resting_load(substeps):
     uphill = np.array([0.0, np.cos(tilt), np.sin(tilt)])
     h = 1.0 / (60 * substeps)
     solver = Solver(model, h, threads=1)
-    solver.advance(model.state(), 60 * substeps)  # 1 s to settle
+    contacts = model.contacts()
+    solver.advance(model.state(), 60 * substeps, contacts)  # 1 s to settle
     slab_x, box_x = _slices(model)
     weight = model.vertex_mass.numpy()[box_x].astype(np.float64).sum() * 9.81 * h
-    imp = solver._impulses
+    imp = contacts.impulses
     n = imp.normal.numpy().astype(np.float64)
     t = imp.tangent.numpy().astype(np.float64)
     partner = imp.partner.numpy()
@@ -434,12 +436,12 @@ def test_an_inelastic_impact_does_not_bounce(substeps):
         b.add_object(ball.vertices, ball.faces, Material(model="rigid", stiffness=1e5),
                      position=(0.0, 0.0, 0.4 + THICKNESS + drop))  # fmt: skip
         model = b.finalize("cpu")
-        state = model.state()
+        state, contacts = model.state(), model.contacts()
         solver = Solver(model, 1.0 / (60 * substeps))
         ball_x = _slices(model)[1]
         low = []
         for _ in range(60 * substeps):  # 1 s
-            solver.step(state)
+            solver.step(state, contacts)
             low.append(state.positions()[ball_x][:, 2].min())
         low = np.array(low)
         band = low < 0.2 + 1.5 * THICKNESS  # within the pairs' reach of the slab's top
@@ -483,7 +485,7 @@ def test_object_motion_matches_numpy(precision):
     # The rigid motion the object-level contact response works with: centre of
     # mass, its velocity, ω = I⁻¹ L and I⁻¹, against NumPy, for a box spinning
     # away from the origin (float32 keeps offsets from a float64 origin).
-    from shapematch_warp.kernels.collide import object_motion_kernel
+    from shapematch_warp.kernels.collide import ContactFeatures, object_motion_kernel
 
     box = make_primitive("box", extents=[0.5, 0.3, 0.15], subdivisions=1)
     b = ModelBuilder()
@@ -499,14 +501,14 @@ def test_object_motion_matches_numpy(precision):
     state.v.assign((V + np.cross(w, x - c)).astype(state.v.numpy().dtype))
     inertia = ref.inertia_about(m, x - c)
 
-    kernel = object_motion_kernel(model.scalar, wp.float64, 1)
+    kernel = object_motion_kernel(model.scalar, ContactFeatures(shards=1, accumulate64=True))
     out = [wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d), wp.zeros(1, dtype=wp.vec3d),
            wp.zeros(1, dtype=wp.mat33d)]  # fmt: skip
     count = wp.ones((1, 1), dtype=wp.float64)
 
     def launch(inv_mass):
         w = wp.array([inv_mass], dtype=wp.float64)
-        inputs = [model.object_vertex_start, model.vertex_mass, w, 0, count, 1, state.x, state.v, *out]
+        inputs = [model.object_vertex_start, model.vertex_mass, 0, 1, w, count, state.x, state.v, *out]
         wp.launch(kernel, dim=1, inputs=inputs)
         return (a.numpy()[0] for a in out)
 
@@ -534,10 +536,10 @@ def test_a_pile_of_very_soft_spheres_is_not_shot_apart(model):
     # 4.2 m/s in 1 s (free fall onto the pile: about 2.1 m/s).
     soft = Material(model=model, stiffness=300.0, beta=0.3, damping=3.0)
     m = rest.sphere_pile(material=soft)
-    state = m.state()
+    state, contacts = m.state(), m.contacts()
     solver = Solver(m, 1.0 / (60 * 16), threads=1)
     for _ in range(60):
-        solver.advance(state, 16)
+        solver.advance(state, 16, contacts)
         v = state.v.numpy()
         assert np.isfinite(v).all()
         assert np.abs(v).max() < 10.0, np.abs(v).max()

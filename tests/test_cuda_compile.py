@@ -1,34 +1,82 @@
 """The CUDA path compiles on a machine without a GPU (NVRTC, ahead of time).
 
-Every kernel in both precisions, for sm_75 (Turing) and sm_90 (Hopper): the
-step kernel with no feature, each feature alone, every pair of features and
-all of them, for each polar method (all 2^9 x 3 combinations would take
-about 90 minutes here), the projection variant of a collision substep, and
-the contact, velocity, sleep and streaming kernels. The cubins go to a folder under Warp's kernel
-cache, so a second run only checks that they are there. The variants are
-compiled in one worker process per CPU core.
+Kernels in both precisions, for sm_75 (Turing) and sm_90 (Hopper). The
+default run compiles a representative set: the step kernel with no feature,
+with each feature alone and with all of them (each polar method), its
+projection variant, and every kernel of a collision substep and of sleeping
+with their features off and on. ``-m aot`` compiles the full matrix: the step
+kernel with every pair of features for each polar method (all 2^9 x 3
+combinations would take about 90 minutes here). The cubins go to a folder
+under Warp's kernel cache, so a second run only checks that they are there.
+The variants are compiled in one worker process per CPU core.
 """
 
-import dataclasses
 import os
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
+import pytest
 import warp as wp
 
-from shapematch_warp.kernels.collide import apply_kernel, collide_kernel, object_motion_kernel
-from shapematch_warp.kernels.project import velocity_kernel
+from shapematch_warp.kernels import collide, project, sleep
 from shapematch_warp.kernels.shape_match import (
     FEATURE_FLAGS,
+    StepFeatures,
     all_step_features,
     pairwise_step_features,
     step_kernel,
 )
-from shapematch_warp.kernels.sleep import measure_kernel, update_kernel
 from shapematch_warp.kernels.stream import stream_kernel
 
 ARCHS = [75, 90]
 PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
+POLARS = ("svd", "svd64", "iterative")
+
+
+def representative_step_features() -> list[StepFeatures]:
+    """The step kernel with no feature, each feature alone, and all features with each polar method."""
+    out = [StepFeatures(**dict.fromkeys(FEATURE_FLAGS, False))]
+    out += [StepFeatures(**{name: name == flag for name in FEATURE_FLAGS}) for flag in FEATURE_FLAGS]
+    for polar in POLARS:
+        iters = StepFeatures.polar_iterations if polar == "iterative" else 0
+        out.append(StepFeatures(polar=polar, polar_iterations=iters, **dict.fromkeys(FEATURE_FLAGS, True)))
+    return out
+
+
+def _contact_features(on: bool) -> collide.ContactFeatures:
+    return collide.ContactFeatures(shards=2, pins=on, sleep=on, ground=on, colliders=on, accumulate64=True)
+
+
+def _kernel(kind: str, scalar, index: int, matrix: str):
+    """One job's kernel: a step variant of ``matrix`` by index, or another kernel with features on/off."""
+    on = bool(index)
+    if kind == "step":
+        variants = pairwise_step_features() if matrix == "pairwise" else representative_step_features()
+        return step_kernel(scalar, variants[index])
+    if kind == "projection":
+        every = StepFeatures(**dict.fromkeys(FEATURE_FLAGS, True), project=True)
+        return step_kernel(scalar, every)
+    if kind == "predict":
+        return project.predict_kernel(scalar, StepFeatures(ground=on, colliders=on, pins=on, sleep=on))
+    if kind == "velocity":
+        return project.velocity_kernel(scalar, _contact_features(on))
+    if kind == "count":
+        return collide.narrow_phase_kernel(scalar, _contact_features(on), True)
+    if kind == "solve":
+        return collide.narrow_phase_kernel(scalar, _contact_features(on), False)
+    if kind == "apply":
+        return collide.apply_kernel(scalar, _contact_features(on))
+    if kind == "motion":
+        return collide.object_motion_kernel(scalar, _contact_features(on))
+    if kind == "carry":
+        return collide.carry_impulses_kernel(wp.float64 if on else scalar)
+    if kind == "measure":
+        return sleep.measure_kernel(scalar, sleep.SleepFeatures(collisions=on))
+    if kind == "update":
+        return sleep.update_kernel(scalar)
+    if kind == "stream":
+        return stream_kernel(scalar)
+    raise ValueError(kind)
 
 
 def _aot_dir() -> str:
@@ -36,49 +84,18 @@ def _aot_dir() -> str:
 
 
 def _compile_chunk(jobs) -> list[str]:
-    """Compiles (kind, precision, features index) jobs; returns the artifact paths."""
+    """Compiles (kind, precision, index, matrix) jobs; returns the artifact paths."""
     wp.config.quiet = True
-    variants = pairwise_step_features()
     out = []
-    for kind, precision, index in jobs:
-        scalar = PRECISIONS[precision]
-        if kind == "stream":
-            kernel = stream_kernel(scalar)
-        elif kind == "collide":
-            kernel = collide_kernel(scalar, wp.float64, bool(index), bool(index), 2, bool(index))
-        elif kind == "apply":
-            kernel = apply_kernel(scalar, wp.float64, 2, bool(index), bool(index))
-        elif kind == "motion":
-            kernel = object_motion_kernel(scalar, wp.float64, 2)
-        elif kind == "velocity":
-            kernel = velocity_kernel(scalar, wp.float64, 2, bool(index))
-        elif kind == "measure":
-            kernel = measure_kernel(scalar, wp.float64, bool(index))
-        elif kind == "update":
-            kernel = update_kernel(scalar)
-        elif kind == "projection":
-            # A collision substep's projection, with every feature.
-            kernel = step_kernel(scalar, dataclasses.replace(variants[-1], project=True))
-        else:
-            kernel = step_kernel(scalar, variants[index])
+    for kind, precision, index, matrix in jobs:
+        kernel = _kernel(kind, PRECISIONS[precision], index, matrix)
         paths = wp.compile_aot_module(kernel.module, arch=ARCHS, module_dir=_aot_dir())
         assert len(paths) == len(ARCHS), (kind, precision, index, paths)
         out += [str(p) for p in paths]
     return out
 
 
-def test_every_kernel_variant_compiles_for_cuda():
-    n = len(FEATURE_FLAGS)
-    assert len(set(all_step_features())) == 2**n * 3
-    variants = pairwise_step_features()
-    assert len(set(variants)) == len(variants) == (1 + n + n * (n - 1) // 2 + 1) * 3
-    for a in FEATURE_FLAGS:
-        for b in FEATURE_FLAGS:
-            assert any(getattr(f, a) and getattr(f, b) for f in variants), (a, b)
-    jobs = [("step", p, i) for p in PRECISIONS for i in range(len(variants))]
-    two = ("stream", "collide", "apply", "velocity", "measure")
-    jobs += [(kind, p, on) for kind in two for p in PRECISIONS for on in (0, 1)]
-    jobs += [(kind, p, 0) for kind in ("motion", "projection", "update") for p in PRECISIONS]
+def _compile(jobs) -> None:
     workers = max(1, min(os.cpu_count() or 1, 4))
     chunks = [jobs[k::workers] for k in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
@@ -86,3 +103,29 @@ def test_every_kernel_variant_compiles_for_cuda():
     assert len(paths) == len(jobs) * len(ARCHS)
     for p in paths:
         assert os.path.getsize(p) > 0, p
+
+
+OTHER_KERNELS = ("predict", "velocity", "count", "solve", "apply", "motion", "carry", "measure", "stream")
+
+
+def test_representative_kernels_compile_for_cuda():
+    variants = representative_step_features()
+    assert len(set(variants)) == len(variants) == 1 + len(FEATURE_FLAGS) + len(POLARS)
+    for flag in FEATURE_FLAGS:
+        assert any(getattr(f, flag) for f in variants), flag
+    jobs = [("step", p, i, "representative") for p in PRECISIONS for i in range(len(variants))]
+    jobs += [(kind, p, on, "") for kind in OTHER_KERNELS for p in PRECISIONS for on in (0, 1)]
+    jobs += [(kind, p, 0, "") for kind in ("projection", "update") for p in PRECISIONS]
+    _compile(jobs)
+
+
+@pytest.mark.aot
+def test_every_pair_of_step_features_compiles_for_cuda():
+    n = len(FEATURE_FLAGS)
+    assert len(set(all_step_features())) == 2**n * 3
+    variants = pairwise_step_features()
+    assert len(set(variants)) == len(variants) == (1 + n + n * (n - 1) // 2 + 1) * 3
+    for a in FEATURE_FLAGS:
+        for b in FEATURE_FLAGS:
+            assert any(getattr(f, a) and getattr(f, b) for f in variants), (a, b)
+    _compile([("step", p, i, "pairwise") for p in PRECISIONS for i in range(len(variants))])

@@ -9,18 +9,9 @@ the suite documents the limitation and flags the day it is fixed.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-_PATH = Path(__file__).resolve().parent.parent / "tools" / "extremes.py"
-_spec = importlib.util.spec_from_file_location("shapematch_tools_extremes", _PATH)
-extremes = importlib.util.module_from_spec(_spec)
-# dataclasses look their module up in sys.modules.
-sys.modules[_spec.name] = extremes
-_spec.loader.exec_module(extremes)
+from tools import extremes
 
 
 def _param(case):

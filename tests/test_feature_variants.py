@@ -34,10 +34,10 @@ FEATURE_CODE = {
     "pins": [r"wp::address\(var_vertex_pinned\b"],
     "clusters": [r"wp::address\(var_group_members\b", r"wp::address\(var_vertex_goal_sum\b"],
     # (not wp::inverse: the volume-preserving fit's fast path inverts a 3x3 too)
-    "plasticity": [r"quad_lift_\d+\(", r"wp::address\(var_group_plastic\b"],
+    "plasticity": [r"quad_lift_\d+\(", r"wp::address\(var_group_plastic_out\b"],
     "quadratic": [r"squares_\d+\(", r"cross_terms_\d+\("],
     "diagnostics": [r"wp::array_store\(var_diag_\w+"],
-    "sleep": [r"wp::address\(var_asleep\b"],
+    "sleep": [r"wp::address\(var_asleep_in\b"],
 }
 
 

@@ -1,12 +1,11 @@
-"""The rest-stability measure (``shapematch rest``): it tells rest from motion, and its command line."""
+"""The rest-stability measure (``python -m tools.rest``): it tells rest from motion, and its command line."""
 
 import math
 
 import numpy as np
 import pytest
 
-from shapematch_warp import rest
-from shapematch_warp.cli import main as cli_main
+from tools import rest
 
 
 @pytest.mark.parametrize("substeps", [2, 16])
@@ -39,7 +38,7 @@ def test_a_slope_case_sits_on_a_face_at_the_ground():
 def test_rest_command_writes_its_table(tmp_path, capsys):
     out = tmp_path / "rest.md"
     args = ["--cases", "box_on_slope", "--substeps", "2", "--settle", "0.2", "--window", "0.2"]
-    status = cli_main(["rest", *args, "--markdown", str(out)])
+    status = rest.main([*args, "--markdown", str(out)])
     assert status == 0
     lines = out.read_text().splitlines()
     assert lines[0].startswith("| case | substeps | at rest |")
@@ -59,13 +58,13 @@ def test_rest_command_writes_its_table(tmp_path, capsys):
     ],
 )
 def test_rest_command_rejects_bad_arguments(args, message, capsys, tmp_path):
-    assert cli_main(["rest", *args]) == 2
+    assert rest.main(args) == 2
     err = capsys.readouterr().err
-    assert err.startswith("shapematch rest: error:") and message in err and err.count("\n") == 1, err
+    assert err.startswith("python -m tools.rest: error:") and message in err and err.count("\n") == 1, err
 
 
 def test_rest_command_rejects_a_bad_substep_list(capsys):
-    assert cli_main(["rest", "--substeps", "2,x"]) == 2
+    assert rest.main(["--substeps", "2,x"]) == 2
     assert "expected integers" in capsys.readouterr().err
 
 

@@ -100,9 +100,9 @@ def _run_default(name):
     model = scene.build(device="cpu")
     solver = scene.make_solver(model)
     try:
-        state = model.state()
+        state, contacts = model.state(), model.contacts()
         for _ in range(scene.simulation.frames):
-            solver.advance(state, scene.simulation.substeps)
+            solver.advance(state, scene.simulation.substeps, contacts)
         x = state.positions()
     finally:
         solver.close()

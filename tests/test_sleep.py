@@ -6,7 +6,7 @@ import warp as wp
 from penetration import penetration_depths
 
 from shapematch_warp import Material, ModelBuilder, Solver
-from shapematch_warp.kernels.sleep import measure_kernel, update_kernel
+from shapematch_warp.kernels.sleep import SleepFeatures, measure_kernel, update_kernel
 from shapematch_warp.meshes import make_primitive
 
 BOX = make_primitive("box", extents=[0.4, 0.4, 0.4], subdivisions=2)
@@ -18,11 +18,11 @@ FPS, SUBSTEPS = 60, 4
 
 def _frames(model, seconds: float, threads: int = 1):
     """Per frame: (world positions, velocities, which objects sleep), over ``seconds``."""
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     solver = Solver(model, 1.0 / (FPS * SUBSTEPS), threads=threads)
     out = []
     for _ in range(round(seconds * FPS)):
-        solver.advance(state, SUBSTEPS)
+        solver.advance(state, SUBSTEPS, contacts)
         out.append((state.positions(), state.v.numpy().astype(np.float64), state.sleeping()))
     solver.close()
     return out
@@ -82,9 +82,9 @@ def test_a_sleeping_box_wakes_when_a_ball_lands_on_it(threads):
 
 
 def test_pile_benchmark_times_sleep_against_no_sleep(capsys):
-    # `shapematch bench --pile --sleep` at a tiny size: one row each, the sleep row
+    # `python -m tools.pile --sleep` at a tiny size: one row each, the sleep row
     # with its ratio to the row without.
-    from shapematch_warp.bench_pile import main
+    from tools.pile import main
 
     assert main(["--sizes", "12", "--settle", "2", "--frames", "1", "--sleep"]) == 0
     rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
@@ -135,14 +135,14 @@ def test_a_woken_object_measures_its_stillness_from_where_it_woke():
     still_time = wp.array([0.3], dtype=wp.float32)
     woken = wp.array([1], dtype=wp.int32)
     update = update_kernel(wp.float32)
-    wp.launch(update, 1, [vertex_start, 0, 0.5, x, v, asleep, still_time, still_from, woken])
+    wp.launch(update, 1, [vertex_start, 0.5, 0, x, v, asleep, still_time, still_from, woken])
     assert still_time.numpy()[0] == 0.0 and woken.numpy()[0] == 0
     np.testing.assert_array_equal(still_from.numpy(), x.numpy())
     # 2 mm on from where it was marked (11 mm from where it was still before): still.
     x = wp.array(start + on, dtype=wp.vec3)
     lower = wp.zeros(1, dtype=wp.vec3f)
-    measure = measure_kernel(wp.float32, wp.float64, False)
-    inputs = [vertex_start, 0, h, distance, 0.0, 0, lower, lower, x, v, asleep, still_time, still_from, woken]
+    measure = measure_kernel(wp.float32, SleepFeatures(collisions=False, accumulate64=True))
+    inputs = [vertex_start, distance, 0.0, 0, h, x, v, asleep, 0, lower, lower, still_time, still_from, woken]
     wp.launch(measure, 1, inputs)
     assert still_time.numpy()[0] == pytest.approx(h), still_time.numpy()
     np.testing.assert_allclose(still_from.numpy(), start + crept, atol=1e-7)

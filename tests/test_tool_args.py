@@ -1,4 +1,4 @@
-"""Bad arguments of the developer tools (bench, bench --pile, rest, tradeoff) are usage errors.
+"""Bad arguments of the commands (bench, tradeoff) and the developer tools (pile, rest) are usage errors.
 
 Every case fails while the arguments are read, before anything is simulated:
 exit status 2 and a one-line ``PROG: error: ...`` naming the option, no traceback.
@@ -12,9 +12,10 @@ import pytest
 
 from shapematch_warp.args import int_at_least, int_list, number_above, number_at_least, resolve_device
 from shapematch_warp.cli import main as cli_main
+from tools import pile, rest
 
 BENCH = ["bench", "--quick", "--no-numpy", "--only", "large"]
-PILE = ["bench", "--pile", "--sizes", "10"]
+PILE = ["pile", "--sizes", "10"]
 AT_LEAST_1 = "must be an integer >= 1"
 
 # (arguments, what the error line says after "PROG: error: ")
@@ -24,8 +25,8 @@ BAD = [
     ([*BENCH, "--objects", "0"], f"argument --objects: {AT_LEAST_1}"),
     ([*BENCH, "--threads", "0"], f"argument --threads: {AT_LEAST_1}"),
     ([*BENCH, "--device", "nope"], "argument --device: Invalid device identifier: nope"),
-    (["bench", "--pile", "--sizes", "10,abc"], "argument --sizes: expected integers separated by commas"),
-    (["bench", "--pile", "--sizes", "0"], "argument --sizes: expected integers >= 1, got '0'"),
+    (["pile", "--sizes", "10,abc"], "argument --sizes: expected integers separated by commas"),
+    (["pile", "--sizes", "0"], "argument --sizes: expected integers >= 1, got '0'"),
     ([*PILE, "--iterations", "0"], "argument --iterations: expected integers in [1, 16], got '0'"),
     ([*PILE, "--iterations", "2,17"], "argument --iterations: expected integers in [1, 16], got '2,17'"),
     ([*PILE, "--substeps", "0"], f"argument --substeps: {AT_LEAST_1}"),
@@ -48,15 +49,23 @@ BAD = [
 ]
 
 
+TOOLS = {"pile": pile.main, "rest": rest.main}
+
+
 def _prog(argv: list[str]) -> str:
-    return "shapematch bench --pile" if "--pile" in argv else f"shapematch {argv[0]}"
+    return f"python -m tools.{argv[0]}" if argv[0] in TOOLS else f"shapematch {argv[0]}"
 
 
-@pytest.mark.parametrize("argv, message", BAD, ids=[f"{_prog(a)[11:]} {' '.join(a[-2:])}" for a, _ in BAD])
+def _main(argv: list[str]) -> int:
+    """The command's or the tool's entry point on ``argv`` (its name first)."""
+    return TOOLS[argv[0]](argv[1:]) if argv[0] in TOOLS else cli_main(argv)
+
+
+@pytest.mark.parametrize("argv, message", BAD, ids=[f"{a[0]} {' '.join(a[-2:])}" for a, _ in BAD])
 def test_bad_tool_arguments_are_usage_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # tradeoff's default output folder is relative
     prog = _prog(argv)
-    assert cli_main(argv) == 2
+    assert _main(argv) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert err.splitlines()[-1].startswith(f"{prog}: error: {message}"), err
@@ -71,10 +80,10 @@ def test_tradeoff_output_that_is_a_file_is_a_usage_error(tmp_path, capsys):
     assert err.startswith("shapematch tradeoff: error: --out: cannot make folder") and err.count("\n") == 1
 
 
-@pytest.mark.parametrize("argv", [["bench"], ["bench", "--pile"], ["rest"], ["tradeoff"]])
+@pytest.mark.parametrize("argv", [["bench"], ["pile"], ["rest"], ["tradeoff"]])
 def test_tool_help_returns_0(argv, capsys):
-    assert cli_main([*argv, "--help"]) == 0
-    assert capsys.readouterr().out.startswith("usage: shapematch ")
+    assert _main([*argv, "--help"]) == 0
+    assert capsys.readouterr().out.startswith(f"usage: {_prog(argv)} ")
 
 
 def test_int_at_least():

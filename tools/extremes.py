@@ -1,6 +1,6 @@
 """Stability at the extremes: a matrix of hard cases, each checked for the same invariants.
 
-Run ``python tools/extremes.py [--markdown docs/extremes.md]`` for the table;
+Run ``python -m tools.extremes [--markdown docs/extremes.md]`` for the table;
 ``tests/test_extremes.py`` runs the same cases as tests. Every case builds a
 small scene, advances it, and at ``samples`` checkpoints checks that
 
@@ -615,7 +615,7 @@ def _goal_energy(model, setup: Setup, x: np.ndarray, v: np.ndarray) -> np.ndarra
         goal = d.goal.numpy().astype(np.float64)
         rot = d.rotation.numpy().astype(np.float64).reshape(-1, 3, 3)
         centre = d.centroid.numpy().astype(np.float64)
-        alpha = solver.object_alpha.numpy().astype(np.float64)
+        alpha = solver.data.object_alpha.numpy().astype(np.float64)
     finally:
         solver.close()
     m = model.vertex_mass.numpy().astype(np.float64)
@@ -646,11 +646,12 @@ def _run(
         dtype = state.v.numpy().dtype
         state.set_positions(x0)
         state.v.assign(v0.astype(dtype))
+        contacts = model.contacts(setup.solver.get("accumulate64", True))
         per = max(1, setup.steps // setup.samples)
         step = 0
         while step < setup.steps:
             n = min(per, setup.steps - step)
-            solver.advance(state, n)
+            solver.advance(state, n, contacts)
             step += n
             visit(step, state.positions(), state.v.numpy().astype(np.float64))
     finally:
@@ -804,7 +805,7 @@ def format_table(results: list[Result]) -> str:
     return "\n".join(lines)
 
 
-TABLE_BEGIN = "<!-- extremes table: written by tools/extremes.py -->"
+TABLE_BEGIN = "<!-- extremes table: written by python -m tools.extremes -->"
 TABLE_END = "<!-- end of extremes table -->"
 
 

@@ -1,4 +1,4 @@
-"""Collision benchmark: piles of 100, 1000 and 10 000 objects (``shapematch bench --pile``).
+"""Collision benchmark: piles of 100, 1000 and 10 000 objects (``python -m tools.pile``).
 
 Mixed balls, cubes and pills (the shapes of ``scenes/pile.toml``) are
 dropped into an open box of static colliders sized to the object count, so
@@ -27,10 +27,10 @@ import time
 import numpy as np
 import warp as wp
 
-from .args import int_at_least, int_list
-from .builder import MAX_CONTACT_PROJECTIONS, Material, ModelBuilder
-from .meshes import make_primitive
-from .solver import Solver
+from shapematch_warp.args import int_at_least, int_list
+from shapematch_warp.builder import MAX_CONTACT_PROJECTIONS, Material, ModelBuilder
+from shapematch_warp.meshes import make_primitive
+from shapematch_warp.solver import Solver
 
 
 def build_pile(count: int, device=None, seed: int = 0, iterations: int = 2, sleep: bool = False):
@@ -75,14 +75,14 @@ def measure(
     """Settles a pile of ``count`` objects, then times ``frames`` frames."""
     model = build_pile(count, iterations=iterations, sleep=sleep)
     solver = Solver(model, 1.0 / (60 * substeps))
-    state = model.state()
+    state, contacts = model.state(), model.contacts()
     for _ in range(settle):
-        solver.advance(state, substeps)
+        solver.advance(state, substeps, contacts)
     asleep = float(state.sleeping().mean())
     solver.phase_seconds = {"step": 0.0, "contacts": 0.0}
     t0 = time.perf_counter()
     for _ in range(frames):
-        solver.advance(state, substeps)
+        solver.advance(state, substeps, contacts)
     wall = time.perf_counter() - t0
     solver.close()
     steps = frames * substeps
@@ -100,7 +100,7 @@ def measure(
 
 def main(argv: list[str] | None = None) -> int:
     """Runs the pile benchmark and prints a Markdown table."""
-    p = argparse.ArgumentParser(prog="shapematch bench --pile", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.pile", description=__doc__.split("\n")[0])
     p.add_argument(
         "--sizes", type=int_list(), default=[100, 1000, 10000], help="object counts, comma separated"
     )

@@ -1,11 +1,12 @@
-"""Contact responses, as Warp functions the substep kernel calls per vertex.
+"""The ground and static colliders: Warp functions the substep kernels call per vertex.
 
-Contacts are position projections with a velocity response, applied after
-the vertex update of every substep: nothing ends a substep inside a
-collider, whatever the step length or speed (the student report's penalty
-force let objects sink). One response serves the ground and every static
-collider (:func:`contact_response_func`); colliders differ only in their
-signed distance (:func:`collider_distance_func`).
+A static contact is a position projection with a velocity response, applied
+after every vertex update: nothing ends a substep inside a collider, at any
+step length or speed. One response (:func:`contact_response_func`) serves the
+ground and every collider (plane, sphere, box, triangle mesh); colliders
+differ only in their signed distance (:func:`collider_distance_func`).
+:func:`static_response_func` applies them all to a vertex and
+:func:`advance_func` is the free update x + h v followed by them.
 """
 
 import functools
@@ -14,7 +15,7 @@ import warp as wp
 
 from .types import types_for
 
-# Static collider kinds, as stored in ``Model.collider_kind``.
+# Static collider kinds (``Colliders.kind``, ``Collider.kind``).
 COLLIDER_PLANE = 0
 COLLIDER_SPHERE = 1
 COLLIDER_BOX = 2
@@ -78,9 +79,8 @@ def contact_response_func(scalar):
       velocity, so a vertex held by static friction does not creep. The
       budget is the substep's, not one response's: a collision substep
       responds several times (``kernels/project.py``), and a vertex pushed
-      out in its prediction was otherwise free in the later responses that
-      found it on the surface, not inside: there the contacts' pushes slid
-      it, and the shape match turned a held vertex into a roll;
+      out earlier in it is still held where a later response finds it on
+      the surface;
     - normal velocity: where phi < 0, reflected with the restitution when
       moving in faster than ``bounce_speed`` (``bounced``: it came out moving
       away), else zeroed, so resting contact does not chatter.
@@ -253,11 +253,9 @@ def collider_distance_func(scalar):
                     n = d * (scalar(query.sign) / r)
                 else:
                     # Inside (or on the surface): out along the nearest face's
-                    # normal. d / r would point anywhere for a vertex resting a
-                    # rounding error under the surface (the closest point is
-                    # float32), and the response zeroes the velocity along n:
-                    # a box sliding down a frictionless mesh ramp lost 6% of
-                    # its travel and drifted sideways.
+                    # normal. d / r points anywhere for a vertex a rounding
+                    # error under the surface (the closest point is float32),
+                    # and the response zeroes the velocity along n.
                     n = vec3(wp.mesh_eval_face_normal(mesh, query.face))
         return phi, n
 
@@ -397,3 +395,42 @@ def static_response_func(scalar, storage, local: bool, ground: bool, colliders: 
             x[i] = svec3(xn)
 
     return respond, store
+
+
+@functools.cache
+def advance_func(scalar, storage, local: bool, ground: bool, colliders: bool):
+    """Returns the free update of a vertex followed by its first static response of a substep.
+
+    ``advance(x, v, h, origin, height, restitution, friction, colliders, bounce_speed)
+    -> (x, v, held, bounced)``: x + h v, then the ground and static colliders
+    (as :func:`static_response_func`, from nothing held); ``held`` is what
+    they held (zero without ground and colliders).
+    """
+    t = types_for(scalar)
+    vec2, vec3 = t.vec2, t.vec3
+    Colliders = collider_struct(storage)
+    respond, _store = static_response_func(scalar, storage, local, ground, colliders)
+
+    @wp.func
+    def advance(
+        x: vec3,
+        v: vec3,
+        h: scalar,
+        origin: vec3,
+        height: scalar,
+        restitution: scalar,
+        friction: scalar,
+        static_colliders: Colliders,
+        bounce_speed: scalar,
+    ):
+        xn = x + h * v
+        vn = v
+        held = vec2(scalar(0.0))
+        bounced = False
+        if wp.static(ground or colliders):
+            xn, vn, held, bounced = respond(
+                xn, v, origin, height, restitution, friction, static_colliders, bounce_speed, h, held
+            )
+        return xn, vn, held, bounced
+
+    return advance
