@@ -296,6 +296,37 @@ def measure_features(
     return row
 
 
+def provenance(command: str) -> str:
+    """One Markdown line saying how a table was measured: the command, commit, machine, versions and date."""
+    import datetime
+    import os
+    import platform
+    import subprocess
+
+    here = os.path.dirname(os.path.abspath(__file__))
+
+    def git(*args: str) -> str:
+        try:
+            out = subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return ""
+        return out.stdout.strip() if out.returncode == 0 else ""
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    if commit != "unknown" and git("status", "--porcelain", "--untracked-files=no"):
+        commit += " (with local changes)"
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return (
+        f"`{command}` at commit {commit}; {cpu}, {os.cpu_count()} cores; Warp {wp.__version__}, "
+        f"Python {platform.python_version()}; {datetime.date.today().isoformat()}."
+    )
+
+
 def format_feature_table(rows: list[FeatureRow]) -> str:
     """Markdown table of the feature comparison rows."""
     lines = [
@@ -356,6 +387,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="compare the feature-free kernel with the all-features one on feature-free objects",
     )
+    p.add_argument(
+        "--markdown",
+        action="store_true",
+        help="print a BENCHMARKS.md section: a heading, how and where it was measured, the table",
+    )
     try:
         args = p.parse_args(argv)
     except SystemExit as exc:
@@ -382,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r.with_collisions / 1e6:.1f} M/s with collisions",
                 file=sys.stderr,
             )
-        print(format_feature_table(frows))
+        _print(args, "What compiling features out is worth", format_feature_table(frows), argv)
         return 0
     rows = (
         [Row("large objects", big, 642, model) for model in models]
@@ -402,8 +438,16 @@ def main(argv: list[str] | None = None) -> int:
             f"  {r.name}: {r.objects} x {r.vertices_per_object} {r.model}: {r.solver / 1e6:.1f} M/s",
             file=sys.stderr,
         )
-    print(format_table(rows))
+    _print(args, "Throughput", format_table(rows), argv)
     return 0
+
+
+def _print(args: argparse.Namespace, title: str, table: str, argv: list[str]) -> None:
+    if args.markdown:
+        command = " ".join(["shapematch bench", *(a for a in argv if a != "--markdown")])
+        print(f"## {title}\n\n{provenance(command)}\n\n{table}")
+    else:
+        print(table)
 
 
 if __name__ == "__main__":

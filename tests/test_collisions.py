@@ -108,7 +108,7 @@ def test_stack_of_boxes_comes_to_rest(substeps):
 
 
 def test_jittered_stacks_come_to_rest_at_16_substeps():
-    # Each box set off by up to 2 mm in x and y (shapematch rest: stack_jittered).
+    # Each box set off by up to 2 mm in x and y (python -m tools.rest: stack_jittered).
     for seed in (1, 2):
         _check_stack_at_rest(rest.box_stack(seed=seed, jitter=0.002), 16)
 
@@ -117,7 +117,7 @@ def test_jittered_stacks_come_to_rest_at_16_substeps():
     strict=True,
     reason="known: at 2 substeps 19 of 24 jittered stacks rest in the third second "
     "(seed 6: 31.7 mm, its soft upper boxes leaning up to 2 degrees after their landing and "
-    "straightening slowly; BENCHMARKS.md, rest stability): the contact solver alone; with [sleep] "
+    "straightening slowly; docs/contact.md): the contact solver alone; with [sleep] "
     "all 8 rest (test_every_jittered_stack_sleeps_at_rest)",
 )
 def test_every_jittered_stack_comes_to_rest_at_2_substeps():
@@ -137,7 +137,7 @@ def test_every_jittered_stack_sleeps_at_rest(substeps):
 
 
 def _check_stack_at_rest(model, substeps: int):
-    """Settles the stack (``shapematch_warp/rest.py``); checks it at rest, still a stack, none sunk in.
+    """Settles the stack (``tools/rest.py``); checks it at rest, still a stack, none sunk in.
 
     Returns the state at 3 s.
     """
@@ -179,7 +179,7 @@ def test_ball_on_a_pinned_slab_rolls_only_beyond_its_tipping_angle(substeps):
     # rigid-body impulses through each contact point: it holds at 8 degrees and
     # rolls at 12 (measured: 0.0 / 0.0 mm in the third second at 2 / 16
     # substeps, and 349.5 / 133.9 mm). On the ground it rolls from 6 degrees
-    # (README, known limitations; `ball_on_slope` in shapematch rest).
+    # (docs/contact.md, known limits; `ball_on_slope` in python -m tools.rest).
     x1, x2, v, _ = rest.settle_and_watch(rest.ball_on_slab(8.0), substeps, threads=1)
     _assert_still(x1, x2, v)
     x1, x2, _v, _ = rest.settle_and_watch(rest.ball_on_slab(12.0), substeps, threads=1)
@@ -189,7 +189,7 @@ def test_ball_on_a_pinned_slab_rolls_only_beyond_its_tipping_angle(substeps):
 _ROCKS_ON_THE_GROUND = pytest.mark.xfail(
     strict=True,
     reason="known: the ground holds only the touching vertices, and an undamped sphere rocks on it "
-    "(4.1 / 3.5 mm in the third second at 2 / 16 substeps, vmax 0.017 m/s; README, known limitations)",
+    "(4.1 / 3.5 mm in the third second at 2 / 16 substeps, vmax 0.017 m/s; docs/contact.md, known limits)",
 )
 
 
@@ -203,8 +203,8 @@ def test_a_lone_undamped_sphere_stays_still(case, substeps):
     # 0.012 mm in the third second at 2 / 16 substeps, vmax < 0.0001 m/s). On the
     # ground, whose contacts push and hold only the touching vertices, the fit spreads
     # each push over the sphere and nothing at the object level holds its rocking
-    # (README, known limitations); supported as a rigid body there (a warm-started
-    # impulse per object through its ground contacts, BENCHMARKS.md "Rest stability")
+    # (docs/contact.md, known limits); supported as a rigid body there (a warm-started
+    # impulse per object through its ground contacts, docs/contact.md)
     # it measured 0.00 mm at both.
     x1, x2, v, _ = rest.settle_and_watch(rest.CASES[case].build(1, False), substeps, threads=1)
     assert np.abs(x2 - x1).max() < 1.0e-4, np.abs(x2 - x1).max()
@@ -228,7 +228,7 @@ def test_pile_of_spheres_comes_to_rest(substeps):
 @pytest.mark.xfail(
     strict=True,
     reason="known: at 2 substeps 5 of 8 drops of the pile rest in the third second "
-    "(1.2-9.7 mm, shapematch rest; 80% over 256 drops): the contact solver alone; with [sleep] "
+    "(1.2-9.7 mm, python -m tools.rest; 80% over 256 drops): the contact solver alone; with [sleep] "
     "every drop rests (test_every_drop_of_the_pile_sleeps_at_rest)",
 )
 def test_every_drop_of_the_pile_comes_to_rest_at_2_substeps():
@@ -251,7 +251,7 @@ def test_every_drop_of_the_pile_sleeps_at_rest(substeps, turned):
 
 
 def _check_pile_at_rest(model, substeps: int):
-    """Settles the pile (``shapematch_warp/rest.py``); checks it apart, inside its box and at rest.
+    """Settles the pile (``tools/rest.py``); checks it apart, inside its box and at rest.
 
     Returns the state at 3 s.
     """
@@ -556,3 +556,46 @@ def test_a_pile_of_very_soft_spheres_is_not_shot_apart(model):
 def test_max_push_speed_must_be_positive_and_finite(speed):
     with pytest.raises(ValueError, match="max_push_speed"):
         ModelBuilder().set_collisions(max_push_speed=speed)
+
+
+def test_a_state_and_its_contacts_resume_bit_for_bit_in_another_solver():
+    # Contacts hold what object-object contact and sleep carry from one substep to
+    # the next (the pairs' impulses and anchors, a sleeping object's bounds and
+    # frame). A pile with [sleep] is stepped 140 substeps (6 of its 16 spheres
+    # asleep, 14 with pairs), saved, and stepped 60 more (all fall asleep); the
+    # saved copy, stepped by a new solver, ends where the first did, bit for bit.
+    # Resumed with fresh contacts instead (the warm starts lost), it does not.
+    model = rest.sphere_pile(1, sleep=True)
+    h = 1.0 / 120
+    first = Solver(model, h, threads=1)
+    state, contacts = model.state(), model.contacts()
+    first.advance(state, 140, contacts)
+    saved, saved_contacts = model.state(), model.contacts()
+    saved.assign(state)
+    saved_contacts.assign(contacts)
+    assert 0 < state.sleeping().sum() < 16 and saved_contacts.impulses.warm.numpy().any()
+    first.advance(state, 60, contacts)
+    first.close()
+
+    second = Solver(model, h, threads=1)
+    resumed = model.state()
+    resumed.assign(saved)
+    second.advance(resumed, 60, saved_contacts)
+    np.testing.assert_array_equal(resumed.positions(), state.positions())
+    np.testing.assert_array_equal(resumed.sleeping(), state.sleeping())
+
+    fresh = model.state()
+    fresh.assign(saved)
+    second.advance(fresh, 60, model.contacts())
+    assert not np.array_equal(fresh.positions(), state.positions())
+    second.close()
+
+
+def test_a_collision_model_needs_its_contacts():
+    model = rest.box_stack()
+    solver = Solver(model, 1.0 / 120, threads=1)
+    with pytest.raises(ValueError, match=r"model\.contacts\(\)"):
+        solver.advance(model.state(), 1)
+    with pytest.raises(ValueError, match="accumulate64"):
+        solver.advance(model.state(), 1, model.contacts(accumulate64=False))
+    solver.close()

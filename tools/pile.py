@@ -28,6 +28,7 @@ import numpy as np
 import warp as wp
 
 from shapematch_warp.args import int_at_least, int_list
+from shapematch_warp.bench import provenance
 from shapematch_warp.builder import MAX_CONTACT_PROJECTIONS, Material, ModelBuilder
 from shapematch_warp.meshes import make_primitive
 from shapematch_warp.solver import Solver
@@ -114,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         help=f"projections per substep (1 to {MAX_CONTACT_PROJECTIONS}), comma separated",
     )
     p.add_argument("--sleep", action="store_true", help="also time each pile with [sleep]")
+    p.add_argument(
+        "--markdown", action="store_true", help="print a BENCHMARKS.md section (heading, provenance)"
+    )
     try:
         args = p.parse_args(argv)
     except SystemExit as exc:
@@ -131,6 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     # iteration count at the same size, and (sleep rows) against no sleep.
     key = {(r["objects"], r["iterations"], r["sleep"]): r["us_per_object_step"] for r in rows}
     smallest = rows[0]["objects"]
+    if args.markdown:
+        command = " ".join(
+            ["python -m tools.pile", *(a for a in (argv or sys.argv[1:]) if a != "--markdown")]
+        )
+        print(f"## Collisions: piles\n\n{provenance(command)}\n")
     header = "| objects | iterations | sleep | vertices | cost per object-step [µs] | vs smallest |"
     header += f" vs {counts[0]} iterations | vs no sleep | asleep | M vertex-steps/s | share in contacts |"
     print(header)

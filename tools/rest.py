@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from shapematch_warp.args import int_at_least, int_list
+from shapematch_warp.bench import provenance
 from shapematch_warp.builder import Material, ModelBuilder, _rotation_matrix
 from shapematch_warp.meshes import make_primitive
 from shapematch_warp.model import Model
@@ -216,7 +217,7 @@ def ball_on_slab(angle_deg: float = 6.0, sleep: bool = False, damping: float = 3
 
     The contact is then an object pair's: rigid-body impulses through each
     contact point, which resist the roll that the ground's vertex contacts
-    do not (README, known limitations).
+    do not (docs/contact.md, known limits).
     """
     return on_slope(ball_mesh(), angle_deg, 0.6, sleep=sleep, slab=True, damping=damping)
 
@@ -370,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(Row(name, n, runs))
             print("| " + " | ".join(rows[-1].cells(args.sleep)) + " |", flush=True)
     table = markdown(rows, args.sleep)
+    print()
+    print(provenance(" ".join(["python -m tools.rest", *(argv if argv is not None else sys.argv[1:])])))
     print()
     print(table, end="")
     if args.markdown is not None:
