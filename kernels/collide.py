@@ -391,8 +391,8 @@ def object_motion(
 
 
 @functools.cache
-def pair_funcs(storage, features: ContactFeatures):
-    """Warp functions of one pair (vertex i of A, B's contact point), for :func:`narrow_phase_kernel`.
+def surface_funcs(storage, features: ContactFeatures):
+    """Warp functions of a pair's geometry (vertex i of A, B's contact point), for the narrow phase.
 
     - ``contact_point(p, ...) -> (phi, n, j0, j1, j2, bw, dent)``: B's surface at
       world point p: the distance phi [m] (B's rest surface under its linear
@@ -403,22 +403,15 @@ def pair_funcs(storage, features: ContactFeatures):
     - ``pair_weights(...) -> (wi, wj, wsum)``: the inverse masses of i and of
       the face vertices (0 where pinned or asleep), and of the pair along n;
     - ``two_sided_normal(n, ...)``: B's normal blended with the opposite of
-      A's own rest normal at i (weight :data:`TWO_SIDED`);
-    - ``rigid_bodies(...) -> (wa, wb, Ia, Ib)``, ``rigid_approach(...) -> (ra, rb, u, Vn)``:
-      the two objects as rigid bodies, and their approach at the contact point;
-    - ``rigid_impulse(...) -> (kept, new_n, new_t)``: the objects' rigid-body
-      impulse through the contact point, accumulated over the substep;
-    - ``vertex_correction(...)``: the vertices' push, friction and approach.
+      A's own rest normal at i (weight :data:`TWO_SIDED`).
     """
     f = features
     st = types_for(storage)
-    local = storage == wp.float32
     scalar = compute_scalar(storage, f.accumulate64)
     t = types_for(scalar)
     vec3, mat33 = t.vec3, t.mat33
     sample = sdf_funcs(scalar)
     triangle_weights = triangle_weights_func(scalar)
-    Impulses = impulse_struct(scalar)
 
     @wp.func
     def contact_point(
@@ -532,6 +525,26 @@ def pair_funcs(storage, features: ContactFeatures):
             if lm > scalar(1.0e-6):
                 out = m2 / lm
         return out
+
+    return contact_point, pair_weights, two_sided_normal
+
+
+@functools.cache
+def rigid_pair_funcs(storage, features: ContactFeatures):
+    """Warp functions of a pair's two objects as rigid bodies, for the narrow phase.
+
+    - ``rigid_bodies(...) -> (wa, wb, Ia, Ib)``: their inverse masses and inertias;
+    - ``rigid_approach(...) -> (ra, rb, u, Vn)``: the arms to the contact point and
+      the approach of their rigid motions there;
+    - ``rigid_impulse(...) -> (kept, new_n, new_t)``: the impulse through the
+      contact point, accumulated over the substep, applied to both objects.
+    """
+    f = features
+    local = storage == wp.float32
+    scalar = compute_scalar(storage, f.accumulate64)
+    t = types_for(scalar)
+    vec3, mat33 = t.vec3, t.mat33
+    Impulses = impulse_struct(scalar)
 
     @wp.func
     def rigid_bodies(
@@ -708,6 +721,19 @@ def pair_funcs(storage, features: ContactFeatures):
             wp.atomic_add(object_dw, shard, b, -(Ib * wp.cross(rb, J)))
         return kept, new_n, new_t
 
+    return rigid_bodies, rigid_approach, rigid_impulse
+
+
+@functools.cache
+def vertex_correction_func(storage, features: ContactFeatures):
+    """Returns ``vertex_correction(...)``: a pair's corrections of its vertices, into the shard's buffers."""
+    f = features
+    st = types_for(storage)
+    scalar = compute_scalar(storage, f.accumulate64)
+    t = types_for(scalar)
+    vec3, mat33 = t.vec3, t.mat33
+    Impulses = impulse_struct(scalar)
+
     @wp.func
     def vertex_correction(
         i: int,
@@ -785,15 +811,7 @@ def pair_funcs(storage, features: ContactFeatures):
         wp.atomic_add(dx, shard, j2, -wj[2] * corr)
         wp.atomic_add(dv, shard, j2, -wj[2] * dvel)
 
-    return (
-        contact_point,
-        pair_weights,
-        two_sided_normal,
-        rigid_bodies,
-        rigid_approach,
-        rigid_impulse,
-        vertex_correction,
-    )
+    return vertex_correction
 
 
 @functools.cache
@@ -823,9 +841,9 @@ def _narrow_phase_kernel(storage, f: ContactFeatures, counting: bool):
     vec3, mat33 = t.vec3, t.mat33
     pair_count = pair_count_func(scalar, f.shards)
     Impulses = impulse_struct(scalar)
-    funcs = pair_funcs(storage, f)
-    contact_point, pair_weights, two_sided_normal, rigid_bodies, rigid_approach, rigid_impulse = funcs[:6]
-    vertex_correction = funcs[6]
+    contact_point, pair_weights, two_sided_normal = surface_funcs(storage, f)
+    rigid_bodies, rigid_approach, rigid_impulse = rigid_pair_funcs(storage, f)
+    vertex_correction = vertex_correction_func(storage, f)
 
     @wp.kernel(enable_backward=False, module="unique")
     def narrow_phase(

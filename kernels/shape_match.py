@@ -383,6 +383,84 @@ def vertex_funcs(storage, features: StepFeatures):
 
 
 @functools.cache
+def cluster_funcs(storage, features: StepFeatures):
+    """Returns ``cluster_goals(...) -> frame``: the goals of every group of a clustered object.
+
+    Every group is fitted to the positions at the start of the substep, and
+    each vertex's goal offsets g - x from its groups are summed into
+    ``vertex_goal_sum``. Returns the object's contact frame, its first
+    group's rotation.
+    """
+    f = features
+    scalar = compute_scalar(storage, f.accumulate64)
+    st = types_for(storage)
+    t = types_for(scalar)
+    vec3, mat33 = t.vec3, t.mat33
+    fit_group = goal_map_funcs(storage, f)
+    group_sums, goal_delta = group_funcs(storage, f)
+
+    @wp.func
+    def cluster_goals(
+        g0: int,
+        g1: int,
+        model: int,
+        is_quad: bool,
+        beta: scalar,
+        plastic_h: scalar,
+        plastic: vec3,
+        org: vec3,
+        group_member_start: wp.array(dtype=wp.int32),
+        group_members: wp.array(dtype=wp.int32),
+        group_rest_center: wp.array(dtype=st.vec3),
+        group_quad_inv_size: wp.array(dtype=st.scalar),
+        group_aqq_inv: wp.array(dtype=st.mat33),
+        group_aqq_inv_sqrt: wp.array(dtype=st.mat33),
+        group_aqq_inv_quad: wp.array(dtype=st.mat99),
+        group_quad_mean: wp.array(dtype=st.vec9),
+        vertex_rest: wp.array(dtype=st.vec3),
+        vertex_mass: wp.array(dtype=st.scalar),
+        x: wp.array(dtype=st.vec3),
+        v: wp.array(dtype=st.vec3),
+        group_rotation: wp.array(dtype=st.quat),
+        group_plastic: wp.array(dtype=st.mat33),
+        vertex_goal_sum: wp.array(dtype=vec3),
+        diag_centroid: wp.array(dtype=st.vec3),
+        diag_apq: wp.array(dtype=st.mat39),
+        diag_rotation: wp.array(dtype=st.mat33),
+        diag_transform: wp.array(dtype=st.mat39),
+    ):
+        frame = wp.identity(3, dtype=scalar)
+        Sp = wp.identity(3, dtype=scalar)
+        for g in range(g0, g1):
+            if wp.static(f.plasticity):
+                Sp = mat33(group_plastic[g])
+            s = scalar(group_quad_inv_size[g])
+            m0 = group_member_start[g]
+            m1 = group_member_start[g + 1]
+            qc = vec3(group_rest_center[g])
+            r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd = group_sums(
+                m0, m1, True, False, qc, Sp, s, is_quad, group_members, vertex_rest, vertex_mass, x, v
+            )
+            shift, t0, R, TL, TS, TX = fit_group(
+                g, model, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
+                group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_rotation,
+                group_plastic, diag_apq, diag_rotation, diag_transform,
+            )  # fmt: skip
+            if g == g0:
+                frame = R
+            c = r + shift
+            if wp.static(f.diagnostics):
+                diag_centroid[g] = st.vec3(c + org)
+            c = c - t0
+            for k in range(m0, m1):
+                i = group_members[k]
+                vertex_goal_sum[i] += goal_delta(i, qc, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
+        return frame
+
+    return cluster_goals
+
+
+@functools.cache
 def contact_frame_funcs(storage, features: StepFeatures):
     """Returns ``(add_to_bounds, write_contact_frame)``: each object's bounds and frame for the contacts.
 
@@ -450,6 +528,7 @@ def step_kernel(storage, features: StepFeatures):
     fit_group = goal_map_funcs(storage, f)
     group_sums, goal_delta = group_funcs(storage, f)
     move_vertex, rigid_motion, object_moments = vertex_funcs(storage, f)
+    cluster_goals = cluster_funcs(storage, f)
     add_to_bounds, write_contact_frame = contact_frame_funcs(storage, f)
     rebase = rebase_func(scalar)
     bounces = (not f.project) and (f.ground or f.colliders)
@@ -558,7 +637,7 @@ def step_kernel(storage, features: StepFeatures):
             r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd = group_sums(
                 start, end, False, True, zero, Sp, s, is_quad, group_members, vertex_rest, vertex_mass, x, v
             )
-            shift, t0, R, TL, TS, TX = fit_group(
+            shift, t0, _R, TL, TS, TX = fit_group(
                 g0, model, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
                 group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_rotation_out,
                 group_plastic_out, diag_apq, diag_rotation, diag_transform,
@@ -586,33 +665,15 @@ def step_kernel(storage, features: StepFeatures):
                     )
         if wp.static(f.clusters):
             if not single:
-                # Every group is fitted to the positions at the start of the substep; each
-                # vertex collects its groups' goals and moves once all are in, to their mean
-                # (a sum would raise the effective alpha above 1).
-                for g in range(g0, g1):
-                    if wp.static(f.plasticity):
-                        Sp = mat33(group_plastic_out[g])
-                    s = scalar(group_quad_inv_size[g])
-                    m0 = group_member_start[g]
-                    m1 = group_member_start[g + 1]
-                    qc = vec3(group_rest_center[g])
-                    r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd = group_sums(
-                        m0, m1, True, False, qc, Sp, s, is_quad, group_members, vertex_rest, vertex_mass, x, v
-                    )
-                    shift, t0, R, TL, TS, TX = fit_group(
-                        g, model, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq,
-                        apq_x, Sp, group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean,
-                        group_rotation_out, group_plastic_out, diag_apq, diag_rotation, diag_transform,
-                    )  # fmt: skip
-                    if g == g0:
-                        frame = R  # a clustered object's contact frame: its first group's rotation
-                    c = r + shift
-                    if wp.static(f.diagnostics):
-                        diag_centroid[g] = st.vec3(c + org)
-                    c = c - t0
-                    for k in range(m0, m1):
-                        i = group_members[k]
-                        vertex_goal_sum[i] += goal_delta(i, qc, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
+                # Each vertex moves once all its groups' goals are in, to their mean (a sum
+                # would raise the effective alpha above 1).
+                frame = cluster_goals(
+                    g0, g1, model, is_quad, beta, plastic_h, plastic, org, group_member_start, group_members,
+                    group_rest_center, group_quad_inv_size, group_aqq_inv, group_aqq_inv_sqrt,
+                    group_aqq_inv_quad, group_quad_mean, vertex_rest, vertex_mass, x, v,
+                    group_rotation_out, group_plastic_out, vertex_goal_sum, diag_centroid, diag_apq,
+                    diag_rotation, diag_transform,
+                )  # fmt: skip
                 c_rigid = zero
                 V_rigid = zero
                 W_rigid = zero
