@@ -6,7 +6,7 @@ that launches its kernel over one shard of objects:
 - without object-object contacts, Müller's substep: ``shape_match`` (fit,
   goals, vertex update, ground and colliders), then the two ``sleep`` stages
   where the scene sleeps;
-- with ``[collisions]``: ``collide.carry_impulses``, ``project.predict``,
+- with ``[collisions]``: ``collide.carry_impulses`` and ``project.predict``,
   then per projection ``shape_match`` and ``collide.resolve`` (broad phase,
   pair count, relaxation passes), ``project.finish_velocity``, then sleep.
 
@@ -310,25 +310,27 @@ class Solver:
         run = self._runner(state, contacts)
         t0 = time.perf_counter()
         in_contacts = 0.0
-        run(collide.carry_impulses)
-        run(project.predict)
+        sleeping = self.model.sleep is not None
         for k in range(self.iterations):
-            run(shape_match)
+            # The first projection starts the substep: the impulses carried, the positions predicted.
+            start = (collide.carry_impulses, project.predict) if k == 0 else ()
+            run(*start, shape_match)
             t1 = time.perf_counter()
             collide.resolve(run, contacts, self.data, projection=k, projections=self.iterations)
             in_contacts += time.perf_counter() - t1
-        run(project.finish_velocity)
-        if self.model.sleep is not None:
-            run(sleep.measure_stillness)
+        run(project.finish_velocity, *((sleep.measure_stillness,) if sleeping else ()))
+        if sleeping:
             run(sleep.update_sleep)
         self.phase_seconds["step"] += (time.perf_counter() - t0) - in_contacts
         self.phase_seconds["contacts"] += in_contacts
 
     def _runner(self, state: State, contacts: Contacts):
-        """``run(stage, **kwargs)``: a stage on every shard in parallel, from launches recorded on first use.
+        """``run(*stages, **kwargs)``: stages on every shard in parallel, from launches recorded on first use.
 
-        Recorded per (state, contacts): a recorded launch replays without
-        packing its arguments again.
+        The shards meet after each call; the stages of one call run shard by
+        shard without meeting in between (each reads and writes only its own
+        objects). Launches are recorded per (state, contacts): a recorded
+        launch replays without packing its arguments again.
         """
         key = (*self._state_key(state), id(contacts))
         entry = self._launches.get(key)
@@ -337,14 +339,16 @@ class Solver:
             entry = self._launches[key] = {"bound": (state, contacts)}
         m, d = self.model, self.data
 
-        def run(stage, **kwargs) -> None:
-            launches = entry.get((stage, *kwargs.items()))
+        def run(*stages, **kwargs) -> None:
+            key = (stages, *kwargs.items())
+            launches = entry.get(key)
             if launches is None:
                 launches = [
-                    stage(m, state, contacts, d, shard, record=True, **kwargs) for shard in self.shards
+                    [stage(m, state, contacts, d, shard, record=True, **kwargs) for stage in stages]
+                    for shard in self.shards
                 ]
-                entry[(stage, *kwargs.items())] = launches
-            self._run_shards(_launch, launches)
+                entry[key] = launches
+            self._run_shards(_launch_all, launches)
 
         return run
 
@@ -416,5 +420,6 @@ class Solver:
             self._pool = None
 
 
-def _launch(launch) -> None:
-    launch.launch()
+def _launch_all(launches) -> None:
+    for launch in launches:
+        launch.launch()
