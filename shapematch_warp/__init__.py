@@ -2,8 +2,8 @@
 
 Müller, Heidelberger, Teschner, Gross: "Meshless deformations based on shape
 matching", SIGGRAPH 2005. Many objects of different meshes and models advance
-together, one launch per substep, on Warp's CPU device or on CUDA, and each
-run is written out as a USD animation.
+together, one launch per stage of a substep, on Warp's CPU device or on CUDA,
+and each run is written out as a USD animation.
 
 Example:
     >>> import shapematch_warp as sm
@@ -13,7 +13,7 @@ Example:
 
 from .builder import Clusters, Material, ModelBuilder, Plasticity
 from .errors import OutputError, SceneError, ShapematchError, SimulationError
-from .model import Ground, Model, State
+from .model import Contacts, Ground, Model, State
 from .run import RunSummary, run_scene
 from .scene import Scene
 from .scene_file import load_scene, parse_scene
@@ -22,6 +22,7 @@ from .usd import UsdAnimationWriter
 
 __all__ = [
     "Clusters",
+    "Contacts",
     "Diagnostics",
     "Ground",
     "Material",
