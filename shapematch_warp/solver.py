@@ -318,9 +318,11 @@ class Solver:
             t1 = time.perf_counter()
             collide.resolve(run, contacts, self.data, projection=k, projections=self.iterations)
             in_contacts += time.perf_counter() - t1
-        run(project.finish_velocity, *((sleep.measure_stillness,) if sleeping else ()))
         if sleeping:
+            run(project.finish_velocity, sleep.measure_stillness)
             run(sleep.update_sleep)
+        else:
+            run(project.finish_velocity)
         self.phase_seconds["step"] += (time.perf_counter() - t0) - in_contacts
         self.phase_seconds["contacts"] += in_contacts
 
