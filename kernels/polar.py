@@ -1,6 +1,6 @@
 """Rotation of the polar decomposition A = R S of a 3x3 matrix, as Warp functions.
 
-Three methods, one speed/accuracy knob (see ``tools/tradeoff.py``):
+Three methods, one speed/accuracy knob (measured by ``shapematch tradeoff``):
 
 - ``"svd"``: ``wp.svd3`` in the precision of the kernel's arithmetic, R = U Vᵀ.
   That is float64 for float32 storage with float64 arithmetic (the solver's

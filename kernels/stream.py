@@ -1,6 +1,6 @@
 """A kernel that only streams the per-vertex arrays of a substep: the memory floor.
 
-``tools/bench.py`` runs it beside the solver: it reads x, v, q and m and
+``shapematch bench`` runs it beside the solver: it reads x, v, q and m and
 writes x and v once per vertex, which is the least traffic any substep of
 the shape-matching scheme can have, so its throughput bounds the solver's.
 """

@@ -1,6 +1,6 @@
 """Speed against accuracy: every solver knob measured against a converged reference.
 
-Run as ``shapematch tradeoff [SCENE ...] --out DIR`` or ``python tools/tradeoff.py``.
+Run as ``shapematch tradeoff [SCENE ...] --out DIR``.
 For each scene:
 
 1. a **reference run**: float64, float64 SVD polar decomposition, and

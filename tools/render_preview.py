@@ -1,6 +1,6 @@
 """Renders one frame of a shapematch USD file to a PNG, for a quick look without a DCC tool.
 
-    python tools/render_preview.py three_shapes.usd --frame 60 -o preview.png
+    python -m tools.render_preview three_shapes.usd --frame 60 -o preview.png
 
 Needs matplotlib (``pip install -e ".[tools]"``). Flat-shaded triangles,
 depth-sorted, without the ground plane: a preview, not a renderer.
