@@ -15,7 +15,12 @@ R and the goal map T:
   stretch where it exceeds the yield strain.
 
 Goals are centred, g = c + T (q~ - mean q~), so Σ m (g - x) = 0 for every
-model: the goals add no momentum.
+model: the goals add no momentum. An object with ``fit = "mueller2005"``
+takes the paper's equations as printed instead (compiled in only where a
+scene has one): linear T = β A / cbrt(det A) + (1 - β) R, A = A_pq A_qq⁻¹
+(R where det A <= :data:`MUELLER_DET_MIN`); quadratic Ã = Ã_pq Ã_qq⁻¹ on the
+uncentred q~, its linear block divided by the cube root of its determinant
+(else [R 0 0]), goals g = c + T q~.
 """
 
 import functools
@@ -24,12 +29,16 @@ import warp as wp
 
 from .polar import polar_rotation_func
 from .quadratic import quadratic_funcs
-from .types import MODEL_LINEAR, MODEL_RIGID, compute_scalar, types_for
+from .types import FIT_MUELLER2005, MODEL_LINEAR, MODEL_RIGID, compute_scalar, types_for
 from .volume import nearest_volume_preserving_func
 
 # A plastic rest-shape update whose determinant falls below this is dropped
 # (the update S_p <- (I + h c (S - I)) S_p is then close to singular).
 PLASTIC_DET_MIN = 1.0e-2
+# The mueller2005 fit normalises A by cbrt(det A) only above this determinant
+# (below, inverted or nearly singular, the goal is the rotation): it bounds the
+# normalisation's stretch at 1 / cbrt(1e-2) = 4.6.
+MUELLER_DET_MIN = 1.0e-2
 
 
 @functools.cache
@@ -133,6 +142,47 @@ def goal_map_funcs(storage, features):
         return TL, TS, TX
 
     @wp.func
+    def paper_map(
+        g: int,
+        model: int,
+        is_quad: bool,
+        beta: scalar,
+        apq: mat33,
+        apq_quad: mat39,
+        R: mat33,
+        aqq_inv: mat33,
+        Sp_inv: mat33,
+        group_aqq_inv_quad: wp.array(dtype=st.mat99),
+    ):
+        # Müller 2005's goal map as printed (the mueller2005 fit): A / cbrt(det A).
+        TL = R
+        TS = mat33(scalar(0.0))
+        TX = mat33(scalar(0.0))
+        if wp.static(f.linear):
+            if model == MODEL_LINEAR:
+                A = apq * aqq_inv
+                det = wp.determinant(A)
+                if det > scalar(MUELLER_DET_MIN):
+                    A = A * (scalar(1.0) / wp.cbrt(det))
+                else:
+                    A = R
+                TL = beta * A + (scalar(1.0) - beta) * R
+        if wp.static(f.quadratic):
+            if is_quad:
+                aqq_inv_quad = mat99(group_aqq_inv_quad[g])
+                if wp.static(f.plasticity):
+                    K_inv = quad_lift(Sp_inv)
+                    aqq_inv_quad = wp.transpose(K_inv) * aqq_inv_quad * K_inv
+                A_quad = apq_quad * aqq_inv_quad
+                L = block39(A_quad, 0)
+                det = wp.determinant(L)
+                if det > scalar(MUELLER_DET_MIN):
+                    TL = beta * (L * (scalar(1.0) / wp.cbrt(det))) + (scalar(1.0) - beta) * R
+                    TS = beta * block39(A_quad, 1)
+                    TX = beta * block39(A_quad, 2)
+        return TL, TS, TX
+
+    @wp.func
     def plastic_flow(
         g: int,
         plastic: vec3,
@@ -166,6 +216,7 @@ def goal_map_funcs(storage, features):
     def fit_group(
         g: int,
         model: int,
+        fit: int,
         is_quad: bool,
         beta: scalar,
         h: scalar,
@@ -199,12 +250,35 @@ def goal_map_funcs(storage, features):
         Sp_inv = mat33(scalar(0.0))
         if wp.static(f.plasticity):
             Sp_inv = wp.inverse(Sp)
-        TL, TS, TX = deformable_map(
-            g, model, is_quad, beta, apq_c, apq_quad, R, Sp_inv, group_aqq_inv_sqrt, group_aqq_inv_quad
-        )
+        aqq_inv = mat33(scalar(0.0))
         if wp.static(f.plasticity):
             # The plastic rest shape has A_qq = S_p A_qq0 S_pᵀ, A_qq⁻¹ = S_p⁻ᵀ A_qq0⁻¹ S_p⁻¹.
             aqq_inv = wp.transpose(Sp_inv) * mat33(group_aqq_inv[g]) * Sp_inv
+        elif wp.static(f.mueller2005):
+            aqq_inv = mat33(group_aqq_inv[g])
+        if wp.static(f.mueller2005):
+            if fit == FIT_MUELLER2005:
+                TL, TS, TX = paper_map(
+                    g, model, is_quad, beta, apq_c, apq_quad, R, aqq_inv, Sp_inv, group_aqq_inv_quad
+                )
+            else:
+                TL, TS, TX = deformable_map(
+                    g,
+                    model,
+                    is_quad,
+                    beta,
+                    apq_c,
+                    apq_quad,
+                    R,
+                    Sp_inv,
+                    group_aqq_inv_sqrt,
+                    group_aqq_inv_quad,
+                )
+        else:
+            TL, TS, TX = deformable_map(
+                g, model, is_quad, beta, apq_c, apq_quad, R, Sp_inv, group_aqq_inv_sqrt, group_aqq_inv_quad
+            )
+        if wp.static(f.plasticity):
             plastic_flow(g, plastic, h, R, apq_c, aqq_inv, Sp, group_plastic)
         if wp.static(f.diagnostics):
             diag_rotation[g] = st.mat33(R)
@@ -213,8 +287,12 @@ def goal_map_funcs(storage, features):
             else:
                 diag_apq[g] = st.mat39(join39(apq_c, mat33(scalar(0.0)), mat33(scalar(0.0))))
             diag_transform[g] = st.mat39(join39(TL, TS, TX))
-        # t0 = T mean(q~) comes off the centroid (centred goals).
+        # t0 = T mean(q~) comes off the centroid (centred goals; the paper's
+        # quadratic terms are uncentred).
         t0 = TL * q_mean + TS * sq_mean + TX * cr_mean
+        if wp.static(f.mueller2005):
+            if fit == FIT_MUELLER2005:
+                t0 = TL * q_mean
         return shift, t0, R, TL, TS, TX
 
     return fit_group

@@ -63,6 +63,7 @@ class StepFeatures:
         polar_iterations: iterations of the ``"iterative"`` method.
         clusters: some object is matched as several overlapping groups.
         plasticity: some object is plastic.
+        mueller2005: some deformable object uses the paper's fit (``Material.fit``).
         sleep: objects may sleep: a sleeping object's substep is skipped.
         accumulate64: with float32 storage, compute in float64 and round once
             on store (a resting float32 object drifts otherwise: the same
@@ -83,6 +84,7 @@ class StepFeatures:
     polar_iterations: int = 4
     clusters: bool = False
     plasticity: bool = False
+    mueller2005: bool = False
     sleep: bool = False
     accumulate64: bool = True
     diagnostics: bool = False
@@ -91,7 +93,7 @@ class StepFeatures:
 
 # The on/off features of a step kernel variant.
 FEATURE_FLAGS = ("linear", "quadratic", "ground", "colliders", "collisions", "pins", "clusters", "plasticity",
-                 "sleep")  # fmt: skip
+                 "mueller2005", "sleep")  # fmt: skip
 
 
 def all_step_features(diagnostics: bool = False) -> list[StepFeatures]:
@@ -114,7 +116,7 @@ def pairwise_step_features() -> list[StepFeatures]:
 
     Every pair of feature flags is on together in at least one variant (the
     code of two features meets only in shared variables, never deeper), at
-    a tenth of the cost of compiling all 2^9 x 3 variants.
+    a twentieth of the cost of compiling all 2^10 x 3 variants.
     """
     sets = [()] + [(a,) for a in FEATURE_FLAGS]
     sets += [(a, b) for k, a in enumerate(FEATURE_FLAGS) for b in FEATURE_FLAGS[k + 1 :]]
@@ -156,9 +158,10 @@ def group_funcs(storage, features: StepFeatures):
 
     ``group_sums(m0, m1, indexed, moments, ...)`` sums over members m0..m1 (of
     ``group_members`` where ``indexed``, else vertices m0..m1) relative to the
-    first member r: Σ m, Σ m q, Σ m (x - r), Σ m (x - r) qᵀ and the quadratic
-    blocks, and (with ``moments``) the rigid-motion moments of the bounce.
-    ``goal_delta(i, ...)`` is g_i - x_i for the group's map.
+    first member r: Σ w, Σ w q, Σ w (x - r), Σ w (x - r) qᵀ and the quadratic
+    blocks, with the fit weights w (the masses, pinned ones times the group's
+    ``pin_weight``), and (with ``moments``) the rigid-motion moments of the
+    bounce with the masses. ``goal_delta(i, ...)`` is g_i - x_i for the group's map.
     """
     f = features
     scalar = compute_scalar(storage, f.accumulate64)
@@ -196,9 +199,11 @@ def group_funcs(storage, features: StepFeatures):
         Sp: mat33,
         s: scalar,
         is_quad: bool,
+        pin_weight: scalar,
         group_members: wp.array(dtype=wp.int32),
         vertex_rest: wp.array(dtype=st.vec3),
         vertex_mass: wp.array(dtype=st.scalar),
+        vertex_pinned: wp.array(dtype=wp.uint8),
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
     ):
@@ -206,6 +211,8 @@ def group_funcs(storage, features: StepFeatures):
         # from the host: float32 masses and offsets would bias the centroid the
         # same way every substep, and a resting object would drift.
         r = vec3(x[member(m0, indexed, group_members)])
+        bm = scalar(0.0)
+        bmd = vec3(scalar(0.0))
         sum_m = scalar(0.0)
         sum_mq = vec3(scalar(0.0))
         sum_md = vec3(scalar(0.0))
@@ -223,6 +230,12 @@ def group_funcs(storage, features: StepFeatures):
             if wp.static(bounces):
                 if moments:
                     mv, mdv, mdd = add_moments(mi, di, vec3(v[i]), mv, mdv, mdd)
+                    if wp.static(f.pins):
+                        bm += mi
+                        bmd += mi * di
+            if wp.static(f.pins):
+                if vertex_pinned[i] != wp.uint8(0):
+                    mi = mi * pin_weight
             md = mi * di
             sum_m += mi
             sum_mq += mi * q
@@ -232,7 +245,10 @@ def group_funcs(storage, features: StepFeatures):
                 if is_quad:
                     apq_sq += wp.outer(md, squares(q, s))
                     apq_x += wp.outer(md, cross_terms(q, s))
-        return r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd
+        if wp.static(not f.pins):
+            bm = sum_m  # the fit weights are the masses
+            bmd = sum_md
+        return r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd, bm, bmd
 
     @wp.func
     def goal_delta(
@@ -404,6 +420,7 @@ def cluster_funcs(storage, features: StepFeatures):
         g0: int,
         g1: int,
         model: int,
+        fit: int,
         is_quad: bool,
         beta: scalar,
         plastic_h: scalar,
@@ -417,8 +434,10 @@ def cluster_funcs(storage, features: StepFeatures):
         group_aqq_inv_sqrt: wp.array(dtype=st.mat33),
         group_aqq_inv_quad: wp.array(dtype=st.mat99),
         group_quad_mean: wp.array(dtype=st.vec9),
+        group_pin_weight: wp.array(dtype=st.scalar),
         vertex_rest: wp.array(dtype=st.vec3),
         vertex_mass: wp.array(dtype=st.scalar),
+        vertex_pinned: wp.array(dtype=wp.uint8),
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
         group_rotation: wp.array(dtype=st.quat),
@@ -438,12 +457,16 @@ def cluster_funcs(storage, features: StepFeatures):
             m0 = group_member_start[g]
             m1 = group_member_start[g + 1]
             qc = vec3(group_rest_center[g])
-            r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd = group_sums(
-                m0, m1, True, False, qc, Sp, s, is_quad, group_members, vertex_rest, vertex_mass, x, v
-            )
+            pw = scalar(1.0)
+            if wp.static(f.pins):
+                pw = scalar(group_pin_weight[g])
+            r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd, _bm, _bmd = group_sums(
+                m0, m1, True, False, qc, Sp, s, is_quad, pw, group_members, vertex_rest, vertex_mass,
+                vertex_pinned, x, v,
+            )  # fmt: skip
             shift, t0, R, TL, TS, TX = fit_group(
-                g, model, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
-                group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_rotation,
+                g, model, fit, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x,
+                Sp, group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_rotation,
                 group_plastic, diag_apq, diag_rotation, diag_transform,
             )  # fmt: skip
             if g == g0:
@@ -539,6 +562,7 @@ def step_kernel(storage, features: StepFeatures):
         object_vertex_start: wp.array(dtype=wp.int32),
         object_group_start: wp.array(dtype=wp.int32),
         object_model: wp.array(dtype=wp.int32),
+        object_fit: wp.array(dtype=wp.int32),
         object_beta: wp.array(dtype=st.scalar),
         object_plastic: wp.array(dtype=st.vec3),
         group_member_start: wp.array(dtype=wp.int32),
@@ -549,6 +573,7 @@ def step_kernel(storage, features: StepFeatures):
         group_aqq_inv_quad: wp.array(dtype=st.mat99),
         group_quad_inv_size: wp.array(dtype=st.scalar),
         group_quad_mean: wp.array(dtype=st.vec9),
+        group_pin_weight: wp.array(dtype=st.scalar),
         vertex_rest: wp.array(dtype=st.vec3),
         vertex_mass: wp.array(dtype=st.scalar),
         vertex_pinned: wp.array(dtype=wp.uint8),
@@ -601,6 +626,9 @@ def step_kernel(storage, features: StepFeatures):
         g0 = object_group_start[o]
         g1 = object_group_start[o + 1]
         model = object_model[o]
+        fit = int(0)
+        if wp.static(f.mueller2005):
+            fit = object_fit[o]
         beta = scalar(object_beta[o])
         is_quad = False
         if wp.static(f.quadratic):
@@ -634,13 +662,17 @@ def step_kernel(storage, features: StepFeatures):
             if wp.static(f.plasticity):
                 Sp = mat33(group_plastic_out[g0])
             s = scalar(group_quad_inv_size[g0])
-            r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd = group_sums(
-                start, end, False, True, zero, Sp, s, is_quad, group_members, vertex_rest, vertex_mass, x, v
-            )
+            pw = scalar(1.0)
+            if wp.static(f.pins):
+                pw = scalar(group_pin_weight[g0])
+            r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd, bm, bmd = group_sums(
+                start, end, False, True, zero, Sp, s, is_quad, pw, group_members, vertex_rest, vertex_mass,
+                vertex_pinned, x, v,
+            )  # fmt: skip
             shift, t0, _R, TL, TS, TX = fit_group(
-                g0, model, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, Sp,
-                group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_rotation_out,
-                group_plastic_out, diag_apq, diag_rotation, diag_transform,
+                g0, model, fit, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq,
+                apq_x, Sp, group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean,
+                group_rotation_out, group_plastic_out, diag_apq, diag_rotation, diag_transform,
             )  # fmt: skip
             c = r + shift
             if wp.static(f.diagnostics):
@@ -651,7 +683,7 @@ def step_kernel(storage, features: StepFeatures):
             V_rigid = zero
             W_rigid = zero
             if wp.static(bounces):
-                c_rigid, V_rigid, W_rigid = rigid_motion(r, sum_m, sum_md, mv, mdv, mdd)
+                c_rigid, V_rigid, W_rigid = rigid_motion(r, bm, bmd, mv, mdv, mdd)
             for i in range(start, end):
                 d = goal_delta(i, zero, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
                 xn = move_vertex(
@@ -668,9 +700,10 @@ def step_kernel(storage, features: StepFeatures):
                 # Each vertex moves once all its groups' goals are in, to their mean (a sum
                 # would raise the effective alpha above 1).
                 frame = cluster_goals(
-                    g0, g1, model, is_quad, beta, plastic_h, plastic, org, group_member_start, group_members,
-                    group_rest_center, group_quad_inv_size, group_aqq_inv, group_aqq_inv_sqrt,
-                    group_aqq_inv_quad, group_quad_mean, vertex_rest, vertex_mass, x, v,
+                    g0, g1, model, fit, is_quad, beta, plastic_h, plastic, org, group_member_start,
+                    group_members, group_rest_center, group_quad_inv_size, group_aqq_inv, group_aqq_inv_sqrt,
+                    group_aqq_inv_quad, group_quad_mean, group_pin_weight, vertex_rest, vertex_mass,
+                    vertex_pinned, x, v,
                     group_rotation_out, group_plastic_out, vertex_goal_sum, diag_centroid, diag_apq,
                     diag_rotation, diag_transform,
                 )  # fmt: skip
@@ -719,9 +752,10 @@ def shape_match(
         step_kernel(m.scalar, d.step_features),
         dim=shard.count,
         inputs=[
-            m.object_vertex_start, m.object_group_start, m.object_model, m.object_beta, m.object_plastic,
-            m.group_member_start, m.group_members, m.group_rest_center, m.group_aqq_inv, m.group_aqq_inv_sqrt,
-            m.group_aqq_inv_quad, m.group_quad_inv_size, m.group_quad_mean,
+            m.object_vertex_start, m.object_group_start, m.object_model, m.object_fit, m.object_beta,
+            m.object_plastic, m.group_member_start, m.group_members, m.group_rest_center, m.group_aqq_inv,
+            m.group_aqq_inv_sqrt, m.group_aqq_inv_quad, m.group_quad_inv_size, m.group_quad_mean,
+            m.group_pin_weight,
             m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count, m.colliders,
             shard.first, d.h, d.gravity, *d.ground, d.bounce_speed, d.plastic_h, d.object_alpha,
             d.object_keep, d.x_old, d.v_extra,

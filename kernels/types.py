@@ -19,6 +19,21 @@ MODEL_QUADRATIC = 2
 
 MODEL_NAMES = {"rigid": MODEL_RIGID, "linear": MODEL_LINEAR, "quadratic": MODEL_QUADRATIC}
 
+# Goal fits of the linear and quadratic models, as stored in ``Model.object_fit``:
+# the volume-preserving map nearest the least-squares one (conservative), or
+# Müller et al. 2005's equations as printed (A / cbrt(det A), uncentred quadratic terms).
+FIT_CONSERVATIVE = 0
+FIT_MUELLER2005 = 1
+
+FIT_NAMES = {"conservative": FIT_CONSERVATIVE, "mueller2005": FIT_MUELLER2005}
+
+# How pinned vertices weigh in the fits, per object: as kinematic points that the
+# fit follows (clamp), or with their own mass (point: a pinned region is a hinge).
+PIN_CLAMP = 0
+PIN_POINT = 1
+
+PIN_NAMES = {"clamp": PIN_CLAMP, "point": PIN_POINT}
+
 
 @dataclass(frozen=True)
 class Types:

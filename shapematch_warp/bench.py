@@ -247,9 +247,11 @@ def with_inert_features(model):
     """
     with wp.ScopedDevice(model.device):
         pinned = wp.zeros(model.vertex_count, dtype=wp.uint8)
+        pin_weight = wp.ones(model.group_count, dtype=model.scalar)
     return dataclasses.replace(
         model,
         vertex_pinned=pinned,
+        group_pin_weight=pin_weight,
         has_pins=True,
         has_clusters=True,
         has_plasticity=True,

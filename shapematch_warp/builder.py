@@ -24,7 +24,7 @@ from .kernels.static_contact import (
     COLLIDER_SPHERE,
     collider_struct,
 )
-from .kernels.types import MODEL_NAMES, MODEL_QUADRATIC, types_for
+from .kernels.types import FIT_NAMES, MODEL_NAMES, MODEL_QUADRATIC, PIN_NAMES, types_for
 from .model import Collider, Collisions, Ground, Model, Sleep
 from .rest_shape import RestShape, rest_shape
 
@@ -52,6 +52,12 @@ class Material:
         beta: blend of the linear (or quadratic) fit with the rotation, in [0, 1].
         damping: c [1/s], time-step independent: velocity kept per substep
             is exp(-c h).
+        fit: the linear and quadratic goal fit. ``"conservative"`` (default):
+            the volume-preserving map nearest the least-squares one, centred
+            quadratic terms (its goal forces are the gradient of an energy).
+            ``"mueller2005"``: the paper's equations as printed, A / cbrt(det A)
+            (R where det A <= 0.01) and uncentred quadratic terms, whose goals
+            may gain energy and momentum (``docs/algorithm.md``).
     """
 
     model: str = "linear"
@@ -59,6 +65,7 @@ class Material:
     alpha: float | None = None
     beta: float = 0.5
     damping: float = 0.0
+    fit: str = "conservative"
 
     def __post_init__(self):
         if self.model not in MODEL_NAMES:
@@ -75,6 +82,8 @@ class Material:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
         if not (math.isfinite(self.damping) and self.damping >= 0.0):
             raise ValueError(f"damping must be finite and >= 0 [1/s], got {self.damping}")
+        if self.fit not in FIT_NAMES:
+            raise ValueError(f"fit must be one of {sorted(FIT_NAMES)}, got {self.fit!r}")
 
 
 @dataclass(frozen=True)
@@ -212,6 +221,7 @@ def _vec3(value, what: str) -> np.ndarray:
 class _Object:
     name: str
     shape_key: tuple
+    geometry_key: tuple
     faces: np.ndarray
     model: int
     material: Material
@@ -430,6 +440,7 @@ class ModelBuilder:
         velocity: Sequence[float] = (0.0, 0.0, 0.0),
         angular_velocity: Sequence[float] = (0.0, 0.0, 0.0),
         pinned: Sequence[int] | np.ndarray | None = None,
+        pin: str = "clamp",
         vertex_weights: np.ndarray | None = None,
         clusters: Clusters | None = None,
         plasticity: Plasticity | None = None,
@@ -449,8 +460,12 @@ class ModelBuilder:
             scale: uniform or per-axis scale of the rest shape, applied first.
             velocity: initial linear velocity [m/s].
             angular_velocity: initial angular velocity about the centre of mass [rad/s].
-            pinned: indices of kinematic vertices (they never move; they keep
-                their mass in the centroid and A_pq).
+            pinned: indices of kinematic vertices (they never move).
+            pin: how the pinned vertices weigh in the fits of their groups:
+                ``"clamp"`` (default) as kinematic points the fit follows (their
+                masses times :func:`~shapematch_warp.rest_shape.pin_weight`: a
+                pinned end face holds a cantilever), ``"point"`` with their own
+                mass (a pinned region is a hinge).
             vertex_weights: relative vertex masses instead of area lumping, [n].
             clusters: overlapping match regions (default: the whole object is one group).
             plasticity: plastic flow of each group (default: elastic).
@@ -482,11 +497,23 @@ class ModelBuilder:
             weights_key = vw.tobytes()
         else:
             vw, weights_key = None, None
+        if pin not in PIN_NAMES:
+            raise ValueError(f"object {name!r}: pin must be one of {sorted(PIN_NAMES)}, got {pin!r}")
+        pins = None
+        if pinned is not None:
+            pins = np.unique(np.asarray(pinned, dtype=np.int64).ravel())
+            if pins.size and (pins.min() < 0 or pins.max() >= len(v)):
+                raise ValueError(f"object {name!r}: pinned vertex index out of range 0..{len(v) - 1}")
+            pins = pins if pins.size else None
         # Copies share one array (and faces): key on identity, but keep the
-        # array alive so the id is not reused while the builder exists.
-        key = (id(vertices), id(faces), tuple(s), weights_key, clusters)
+        # array alive so the id is not reused while the builder exists. The
+        # signed distance grid depends on the geometry only.
+        geometry = (id(vertices), id(faces), tuple(s))
+        clamp = pin == "clamp" and pins is not None
+        uncentred = material.fit == "mueller2005" and material.model == "quadratic"
+        key = (*geometry, weights_key, clusters, pins.tobytes() if clamp else None, uncentred)
         if key not in self._shapes:
-            self._shapes[key] = rest_shape(v * s, f, vw, clusters)
+            self._shapes[key] = rest_shape(v * s, f, vw, clusters, pins if clamp else None, True, uncentred)
             self._shape_vertices[key] = (vertices, faces)
         shape = self._shapes[key]
 
@@ -506,17 +533,11 @@ class ModelBuilder:
             if not (math.isfinite(m) and m > 0):
                 raise ValueError(f"object {name!r}: mass must be > 0 [kg], got {m}")
 
-        pins = None
-        if pinned is not None:
-            pins = np.unique(np.asarray(pinned, dtype=np.int64).ravel())
-            if pins.size and (pins.min() < 0 or pins.max() >= len(v)):
-                raise ValueError(f"object {name!r}: pinned vertex index out of range 0..{len(v) - 1}")
-            pins = pins if pins.size else None
-
         self._objects.append(
             _Object(
                 name=name,
                 shape_key=key,
+                geometry_key=(*geometry, weights_key),
                 faces=f,
                 model=MODEL_NAMES[material.model],
                 material=material,
@@ -540,16 +561,16 @@ class ModelBuilder:
         grids = []
         object_grid = np.empty(len(self._objects), np.int32)
         for k, o in enumerate(self._objects):
-            if o.shape_key not in index:
+            if o.geometry_key not in index:
                 if len(o.faces) == 0:
                     raise ValueError(
                         f"object {o.name!r}: collisions need a closed triangle mesh, it has no faces"
                     )
-                index[o.shape_key] = len(grids)
+                index[o.geometry_key] = len(grids)
                 grids.append(
                     build_sdf(self._shapes[o.shape_key].rest, o.faces, resolution=self.collisions.resolution)
                 )
-            object_grid[k] = index[o.shape_key]
+            object_grid[k] = index[o.geometry_key]
         packed = pack_grids(grids)
         return {
             "object_grid": wp.array(object_grid, dtype=wp.int32, device=device),
@@ -669,6 +690,10 @@ class ModelBuilder:
         alpha_raw = np.array([np.nan if o.material.alpha is None else o.material.alpha for o in objs])
         model_ids = np.array([o.model for o in objs], dtype=np.int32)
         has_quad = bool(np.any(model_ids == MODEL_QUADRATIC))
+        # The fit matters only for deformable objects (rigid is R either way).
+        fit_ids = np.array(
+            [FIT_NAMES[o.material.fit] if o.material.model != "rigid" else 0 for o in objs], dtype=np.int32
+        )
         plastic = np.array(
             [
                 (0.0, 0.0, 0.0)
@@ -746,6 +771,7 @@ class ModelBuilder:
                 t.mat99,
             ),
             group_quad_inv_size=arr([1.0 / g.size for g, _ in groups], scalar),
+            group_pin_weight=arr([g.pin_weight for g, _ in groups] if has_pins else np.ones(1), scalar),
             group_quad_mean=arr(
                 np.stack([g.quad_mean for g, _ in groups]) if has_quad else np.zeros((n_quad, 9)), t.vec9
             ),
@@ -764,6 +790,8 @@ class ModelBuilder:
             has_pins=has_pins,
             has_clusters=has_clusters,
             has_plasticity=has_plasticity,
+            object_fit=arr(fit_ids, wp.int32),
+            host_object_fit=fit_ids,
             colliders=colliders,
             collider_specs=list(self._colliders),
             collider_meshes=collider_meshes,

@@ -15,7 +15,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.collide import IMPULSE_FIELDS, make_impulses
-from .kernels.types import MODEL_LINEAR, MODEL_QUADRATIC, compute_scalar, types_for
+from .kernels.types import FIT_MUELLER2005, MODEL_LINEAR, MODEL_QUADRATIC, compute_scalar, types_for
 
 
 @dataclass
@@ -125,6 +125,7 @@ class Model:
         object_alpha_raw: per-step alpha (time-step dependent), shape [O]; NaN where stiffness is given.
         object_damping: c [1/s], shape [O]; velocity kept per step exp(-c h).
         object_plastic: (yield, creep [1/s], max) of plastic flow, zeros where elastic, shape [O], vec3.
+        object_fit: the goal fit, ``kernels.types.FIT_*`` (0 conservative, 1 mueller2005), shape [O], int32.
         group_member_start: first membership of each group, shape [G + 1], int32 (CSR into group_members).
         group_members: vertex index of each membership, shape [K], int32 (size 1 without clusters:
             a single group is its object's contiguous vertex range).
@@ -139,6 +140,9 @@ class Model:
             are q~ = [x, y, z, x²/L, y²/L, z²/L, xy/L, yz/L, zx/L], all in metres, so that
             Ã_qq stays well conditioned at any size, shape [G].
         group_quad_mean: q~̄ = Σ m q~ / Σ m [m], shape [G], vec9 (size 1 without quadratic objects).
+        group_pin_weight: the factor of the group's pinned vertices' masses in its fits (1 for
+            ``pin = "point"``), shape [G] (size 1 without pins). The group moments above are
+            taken with these fit weights.
         vertex_rest: rest offset q from the object's rest centre of mass [m], shape [V], vec3.
         vertex_mass: vertex masses [kg], shape [V].
         vertex_pinned: 1 for kinematic (pinned) vertices, shape [V], uint8 (size 1 if none).
@@ -205,6 +209,9 @@ class Model:
     has_pins: bool
     has_clusters: bool
     has_plasticity: bool
+    object_fit: wp.array = None
+    host_object_fit: np.ndarray = None
+    group_pin_weight: wp.array = None
     colliders: object = None
     collider_specs: list = field(default_factory=list)
     collider_meshes: list = field(default_factory=list)
@@ -236,6 +243,11 @@ class Model:
     def has_linear(self) -> bool:
         """True if any object uses the linear model."""
         return bool(np.any(self.host_object_model == MODEL_LINEAR))
+
+    @property
+    def has_mueller2005(self) -> bool:
+        """True if any deformable object uses the paper's fit (``Material(fit="mueller2005")``)."""
+        return self.host_object_fit is not None and bool(np.any(self.host_object_fit == FIT_MUELLER2005))
 
     @property
     def has_quadratic(self) -> bool:

@@ -29,20 +29,30 @@ PINV_RTOL = 1.0e-9
 # quadratic modes that barely exist, and inverting them would amplify
 # round-off into goals far off the shape.
 QUAD_PINV_RTOL = 1.0e-2
+# Clamped pins weigh in their group's fits this many times as much as the
+# group's free vertices together, in mass and in moment about the pins (see
+# pin_weight): the fit follows them to about 1/PIN_DOMINANCE, and the rest
+# moments stay well conditioned in float32.
+PIN_DOMINANCE = 1.0e3
 
 
 @dataclass
 class Group:
-    """Mass-normalised rest data of one match group (weights of the whole object sum to 1)."""
+    """Mass-normalised rest data of one match group (weights of the whole object sum to 1).
+
+    The fit weights are the vertex masses, times :func:`pin_weight` for
+    clamped pinned vertices; the moments below are taken with them.
+    """
 
     members: np.ndarray | None  # vertex indices (local), or None for the whole object
-    center: np.ndarray  # rest centre of mass relative to the object's [m], [3]
+    center: np.ndarray  # rest centre of the fit weights relative to the object's centre of mass [m], [3]
     mass: float  # mass fraction of the object, (0, 1] (more than 1 in total with overlaps)
     aqq_inv: np.ndarray  # (Σ w q qᵀ)⁻¹ [1/m²], [3, 3]
     aqq_inv_sqrt: np.ndarray  # (Σ w q qᵀ)^(-1/2) [1/m], zero without volume, [3, 3]
-    aqq_inv_quad: np.ndarray  # (Σ w q~ q~ᵀ)⁻¹, [9, 9]
-    quad_mean: np.ndarray  # mass-weighted mean of q~ over the group, [9]
-    size: float  # RMS radius sqrt(tr Σ w q qᵀ / Σ w) [m]; q~ uses q²/size
+    aqq_inv_quad: np.ndarray  # (Σ w q~ q~ᵀ)⁻¹ (q~ centred, uncentred for the mueller2005 fit), [9, 9]
+    quad_mean: np.ndarray  # fit-weighted mean of q~ over the group, [9]
+    size: float  # RMS radius sqrt(tr Σ m q qᵀ / Σ m) [m] (masses); q~ uses q²/size
+    pin_weight: float = 1.0  # factor of the group's pinned vertices' masses in its fits
 
 
 @dataclass
@@ -111,12 +121,21 @@ def _volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def rest_shape(
-    vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray | None, clusters: Clusters | None
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    weights: np.ndarray | None,
+    clusters: Clusters | None,
+    pinned: np.ndarray | None = None,
+    clamp: bool = True,
+    uncentred_quadratic: bool = False,
 ) -> RestShape:
     """Rest data of a mesh (``vertices`` [m], already scaled).
 
     Vertex masses are the relative ``weights``, or by area lumping if None;
     the match groups are the ``clusters``, or the whole object if None.
+    ``pinned`` vertex indices weigh in the fits by :func:`pin_weight` with
+    ``clamp``, by their mass without. ``uncentred_quadratic``: Ã_qq of the
+    uncentred quadratic coordinates (the ``mueller2005`` fit).
     """
     n = len(vertices)
     if weights is None:
@@ -142,14 +161,23 @@ def rest_shape(
     # float32 denormals, which made pure-float32 quadratic kernels 1.8x slower.
     extent = float(np.ptp(vertices, axis=0).max()) if n > 1 else 1.0
     rest[np.abs(rest) < 1e-12 * extent] = 0.0
+    pins = np.zeros(n, dtype=bool)
+    if pinned is not None and clamp:
+        pins[np.asarray(pinned, dtype=np.int64)] = True
+
+    def group(members):
+        return _group(rest, w, members, pins, uncentred_quadratic)
+
     if clusters is None:
-        groups = [_group(rest, w, None)]
+        groups = [group(None)]
         inv_count = None
     else:
         groups = _cluster_groups(rest, w, clusters)
         if len(groups) == 1:
-            groups, inv_count = [_group(rest, w, None)], None
+            groups, inv_count = [group(None)], None
         else:
+            if pins.any() or uncentred_quadratic:
+                groups = [group(g.members) for g in groups]
             count = np.zeros(n)
             for g in groups:
                 count[g.members] += 1
@@ -166,29 +194,74 @@ def rest_shape(
     )
 
 
-def _group(rest: np.ndarray, w: np.ndarray, members: np.ndarray | None) -> Group:
-    """Rest data of the group of ``members`` (all vertices if None)."""
+def pin_weight(q: np.ndarray, m: np.ndarray, pinned: np.ndarray) -> float:
+    """The factor λ of a group's clamped pinned vertices' masses in its fits.
+
+    λ = PIN_DOMINANCE max(M_free / M_pinned, I_free / I_pinned), I the second
+    moments Σ m |q - q_p|² about the pins' centre q_p: the pins outweigh the
+    free vertices PIN_DOMINANCE times in translation and, unless they are a
+    single point (a pivot), in rotation. 1 where the group has no pins or no
+    free vertex. ``q`` [n, 3] rest offsets [m], ``m`` [n] masses, ``pinned`` [n] bool.
+    """
+    if not pinned.any() or pinned.all():
+        return 1.0
+    mp, mf = m[pinned], m[~pinned]
+    qp = (mp @ q[pinned]) / mp.sum()
+    ip = float(mp @ np.sum((q[pinned] - qp) ** 2, axis=1))
+    i_f = float(mf @ np.sum((q[~pinned] - qp) ** 2, axis=1))
+    ratio = mf.sum() / mp.sum()
+    if ip > 1e-12 * (ip + i_f):
+        ratio = max(ratio, i_f / ip)
+    return PIN_DOMINANCE * max(ratio, 1.0)
+
+
+def _group(
+    rest: np.ndarray,
+    w: np.ndarray,
+    members: np.ndarray | None,
+    pins: np.ndarray | None = None,
+    uncentred_quadratic: bool = False,
+) -> Group:
+    """Rest data of the group of ``members`` (all vertices if None).
+
+    The offsets q the kernel matches are the object's (its rest centre of
+    mass at 0) for a whole object and the group's for a cluster (its centre
+    of fit weights at 0); the moments are about the centre of fit weights.
+    ``pins``: which vertices are clamped pins (bool, [n]), or None.
+    """
+    if pins is None:
+        pins = np.zeros(len(rest), dtype=bool)
     if members is not None:
-        rest, w = rest[members], w[members]
+        rest, w, pins = rest[members], w[members], pins[members]
     mass = float(w.sum())
-    center = (w @ rest) / mass
     scale = float(np.abs(rest).max()) or 1.0
-    center[np.abs(center) < 1e-12 * scale] = 0.0
-    q = rest - center
-    aqq = np.einsum("i,ij,ik->jk", w, q, q)
-    size = math.sqrt(max(np.trace(aqq) / mass, 0.0)) or 1.0
+
+    def centre(weights):
+        c = (weights @ rest) / weights.sum()
+        c[np.abs(c) < 1e-12 * scale] = 0.0
+        return c
+
+    lam = pin_weight(rest, w, pins)
+    wf = np.where(pins, w * lam, w) if lam != 1.0 else w
+    center = centre(wf)
+    qm = rest - center
+    aqq = np.einsum("i,ij,ik->jk", wf, qm, qm)
+    qs = qm if wf is w else rest - centre(w)
+    size = math.sqrt(max(np.trace(np.einsum("i,ij,ik->jk", w, qs, qs)) / mass, 0.0)) or 1.0
+    q = qm if members is not None else rest - centre(w)
     qt = quad_coords(q, 1.0 / size)
-    # Centred quadratic moments: goals are g = c + T (q~ - mean q~).
-    quad_mean = (w @ qt) / mass
+    # Centred quadratic moments: goals are g = c + T (q~ - mean q~) (uncentred for mueller2005).
+    quad_mean = (wf @ qt) / wf.sum()
     return Group(
         members=members,
         center=center,
         mass=mass,
         aqq_inv=_pinv_sym(aqq),
         aqq_inv_sqrt=_inv_sqrt_sym(aqq),
-        aqq_inv_quad=_quad_inverse(qt - quad_mean, w),
+        aqq_inv_quad=_quad_inverse(qt if uncentred_quadratic else qt - quad_mean, wf),
         quad_mean=quad_mean,
         size=size,
+        pin_weight=lam,
     )
 
 

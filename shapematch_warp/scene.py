@@ -121,6 +121,7 @@ class ObjectSpec:
         mass: total mass [kg], or None when ``density`` is given.
         density: [kg/m³], or None.
         pinned: sorted indices of vertices that never move, or None.
+        pin: ``"clamp"`` or ``"point"``: how the pinned vertices weigh in the fits.
         clusters: overlapping match regions, or None (the whole object is one group).
         plasticity: plastic flow, or None (elastic).
     """
@@ -137,6 +138,7 @@ class ObjectSpec:
     mass: float | None
     density: float | None
     pinned: np.ndarray | None
+    pin: str = "clamp"
     clusters: Clusters | None = None
     plasticity: Plasticity | None = None
 
@@ -219,6 +221,7 @@ class Scene:
                     velocity=obj.velocity,
                     angular_velocity=obj.angular_velocity,
                     pinned=obj.pinned,
+                    pin=obj.pin,
                     clusters=obj.clusters,
                     plasticity=obj.plasticity,
                     name=obj.name,

@@ -56,9 +56,13 @@ default)::
     stiffness = 1.0e4         # k [1/s²]: alpha = min(1, k h²) per substep; or alpha (0, 1], not both
     beta = 0.5                # blend of the linear/quadratic fit with the rotation, in [0, 1]
     damping = 0.0             # c [1/s]: velocity kept per substep exp(-c h)
+    fit = "conservative"      # or "mueller2005": the paper's A / cbrt(det A) and uncentred
+    #                           quadratic terms (docs/algorithm.md)
     pinned = { indices = [0, 1] }   # vertices that never move; or
     # pinned = { box = [[x0, y0, z0], [x1, y1, z1]] }  # all vertices in the box, in the mesh's
     #                           own frame after scale, before rotation and translation
+    pin = "clamp"             # the fit follows the pinned vertices (a pinned face clamps);
+    #                           "point": they weigh their mass (a pinned region is a hinge)
     copies = { count = [10, 10, 1], spacing = 1.2 }    # a grid of copies, see below
     clusters = { count = [4, 1, 1] }   # overlapping match regions (Müller 2005 §4.4); or
     # clusters = { cell = 0.25 }       # cubes of this edge [m]; optional overlap (default 0.5
@@ -104,7 +108,7 @@ from .builder import (
 )
 from .errors import SceneError
 from .kernels.polar import POLAR_METHODS
-from .kernels.types import MODEL_NAMES
+from .kernels.types import FIT_NAMES, MODEL_NAMES, PIN_NAMES
 from .meshes import PRIMITIVES, MeshError, Param, TriMesh, load_mesh, make_primitive
 from .model import Collisions, Sleep
 from .scene import (
@@ -135,7 +139,8 @@ _SIMULATION_KEYS = ("fps", "substeps", "frames", "gravity", "precision", "polar"
 _GROUND_KEYS = ("height", "restitution", "friction", "half_size")
 _OBJECT_KEYS = (
     "name", "mesh", "position", "rotation", "scale", "velocity", "angular_velocity", "mass", "density",
-    "model", "stiffness", "alpha", "beta", "damping", "pinned", "copies", "clusters", "plasticity",
+    "model", "stiffness", "alpha", "beta", "damping", "fit", "pinned", "pin", "copies", "clusters",
+    "plasticity",
 )  # fmt: skip
 _PINNED_KEYS = ("indices", "box")
 _CLUSTERS_KEYS = ("cell", "count", "overlap")
@@ -524,6 +529,9 @@ class _Reader:
 
         material = self.material(t)
         pinned = self.pinned(t, mesh, scale)
+        pin = t.string("pin", "clamp", choices=tuple(PIN_NAMES))
+        if t.has("pin") and pinned is None:
+            t.fail("pin", "says how pinned vertices weigh in the fit: give pinned = { ... } too")
         clusters = self.clusters(t)
         plasticity = self.plasticity(t)
 
@@ -538,6 +546,7 @@ class _Reader:
             "mass": mass,
             "density": density,
             "pinned": pinned,
+            "pin": pin,
             "clusters": clusters,
             "plasticity": plasticity,
         }
@@ -621,6 +630,7 @@ class _Reader:
             alpha=alpha,
             beta=t.number("beta", 0.5, ge=0.0, le=1.0),
             damping=t.number("damping", 0.0, ge=0.0, unit="1/s"),
+            fit=t.string("fit", "conservative", choices=tuple(FIT_NAMES)),
         )
 
     def pinned(self, t: _Table, mesh: TriMesh, scale: tuple) -> np.ndarray | None:

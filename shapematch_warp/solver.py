@@ -246,6 +246,7 @@ class Solver:
             pins=model.has_pins,
             clusters=model.has_clusters,
             plasticity=model.has_plasticity,
+            mueller2005=model.has_mueller2005,
             sleep=model.sleep is not None,
             accumulate64=bool(accumulate64) and model.scalar == wp.float32,
             polar=polar,

@@ -24,6 +24,15 @@ the rest centre of mass):
 - g = T q + c (or T (q~ - q̄~) + c, q̄~ the mass-weighted mean);
 - v <- keep v + alpha (g - x) / h + h gravity, x <- x + h v;
 - ground plane and pinned vertices (see :func:`step`).
+
+With ``Material(fit="mueller2005")`` the paper's equations as printed:
+linear A = A_pq A_qq⁻¹ normalised to A / cbrt(det A) (A = R where det A <=
+0.01), quadratic Ã the least-squares fit on the uncentred q~ (linear terms
+first), its linear block L replaced by L / cbrt(det L) (else [R 0 0]), and
+g = T q~ + c. Clamped pins (``pin="clamp"``, the default) weigh in the sums
+above with their mass times λ = 1000 max(M_free / M_pins, I_free / I_pins),
+I the second moments about the pins' rest centre (the mass ratio alone for
+a single pin); with ``pin="point"`` with their mass.
 """
 
 from __future__ import annotations
@@ -45,6 +54,8 @@ PINV_RCOND = 1.0e-9
 # moment are not fitted: small clusters have quadratic modes that barely
 # exist, and fitting them amplifies round-off (the project's specification).
 QUAD_MOMENT_FLOOR = 1.0e-2
+# The mueller2005 fit normalises A by cbrt(det A) only above this determinant.
+MUELLER_DET_MIN = 1.0e-2
 
 
 # ---------------------------------------------------------------------------
@@ -163,6 +174,7 @@ class ObjectSpec:
     angular_velocity: tuple = (0.0, 0.0, 0.0)
     pinned: Any = None
     vertex_weights: np.ndarray | None = None
+    pin: str = "clamp"
 
     def builder_kwargs(self) -> dict:
         """Keyword arguments of ``ModelBuilder.add_object`` after (vertices, faces, material)."""
@@ -175,6 +187,7 @@ class ObjectSpec:
             "velocity": self.velocity,
             "angular_velocity": self.angular_velocity,
             "pinned": self.pinned,
+            "pin": self.pin,
             "vertex_weights": self.vertex_weights,
         }
 
@@ -189,10 +202,13 @@ class RefObject:
         m: vertex masses [kg], [n].
         com: rest centre of mass in mesh coordinates (scaled) [m].
         size: RMS rest radius L = sqrt(Σ m |q|² / M) [m].
-        aqq: Σ m q qᵀ [kg m²], [3, 3]; aqq_inv its pseudo-inverse.
+        aqq: Σ w (q - q̄)(q - q̄)ᵀ [kg m²], [3, 3]; aqq_inv its pseudo-inverse.
         beta, stiffness, alpha, damping: material parameters (stiffness or alpha is None).
         pinned: boolean mask of pinned vertices, [n].
         x0, v0: initial positions [m] and velocities [m/s], [n, 3].
+        fit: ``"conservative"`` or ``"mueller2005"``.
+        w: the fit weights [kg]: the masses, clamped pins' times their λ, [n].
+        qbar: Σ w q / Σ w, the rest centre of the fit weights [m], [3].
     """
 
     model: str
@@ -209,6 +225,9 @@ class RefObject:
     pinned: np.ndarray
     x0: np.ndarray
     v0: np.ndarray
+    fit: str = "conservative"
+    w: np.ndarray | None = None
+    qbar: np.ndarray | None = None
 
     @property
     def mass(self) -> float:
@@ -277,6 +296,16 @@ def ref_object(spec: ObjectSpec) -> RefObject:
     pinned = np.zeros(len(q), dtype=bool)
     if spec.pinned is not None:
         pinned[np.asarray(spec.pinned, dtype=np.int64)] = True
+    w, qbar = m, np.zeros(3)
+    if spec.pin == "clamp" and pinned.any() and not pinned.all():
+        qp = m[pinned] @ q[pinned] / m[pinned].sum()
+        second = m * np.sum((q - qp) ** 2, axis=1)
+        lam = m[~pinned].sum() / m[pinned].sum()
+        if second[pinned].sum() > 1e-12 * second.sum():
+            lam = max(lam, second[~pinned].sum() / second[pinned].sum())
+        w = np.where(pinned, m * 1000.0 * max(lam, 1.0), m)
+        qbar = w @ q / w.sum()
+    qw = q - qbar
     rot = rotation_matrix(spec.rotation)
     rq = q @ rot.T
     x0 = np.asarray(spec.position, dtype=np.float64) + rot @ com + rq
@@ -287,8 +316,8 @@ def ref_object(spec: ObjectSpec) -> RefObject:
         m=m,
         com=com,
         size=size,
-        aqq=np.einsum("i,ij,ik->jk", m, q, q),
-        aqq_inv=_pinv(np.einsum("i,ij,ik->jk", m, q, q)),
+        aqq=np.einsum("i,ij,ik->jk", w, qw, qw),
+        aqq_inv=_pinv(np.einsum("i,ij,ik->jk", w, qw, qw)),
         beta=float(mat.beta),
         stiffness=None if mat.stiffness is None else float(mat.stiffness),
         alpha=None if mat.alpha is None else float(mat.alpha),
@@ -296,6 +325,9 @@ def ref_object(spec: ObjectSpec) -> RefObject:
         pinned=pinned,
         x0=x0,
         v0=v0,
+        fit=getattr(mat, "fit", "conservative"),
+        w=w,
+        qbar=qbar,
     )
 
 
@@ -332,38 +364,51 @@ class StepResult:
 
 def goal_map(obj: RefObject, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Centroid, A_pq (3x9), R and T (3x9) of one object at positions x [n, 3]."""
-    m, q = obj.m, obj.q
+    w, q = obj.w, obj.q - obj.qbar
     # The centroid and the offsets from it in extended precision (80-bit on
     # x86): otherwise the reference's own rounding of c, eps |c|, would be in
     # every offset of an object far from the origin.
     xl = x.astype(np.longdouble)
-    cl = m.astype(np.longdouble) @ xl / np.longdouble(m.sum())
+    cl = w.astype(np.longdouble) @ xl / np.longdouble(w.sum())
     c, d = cl.astype(np.float64), (xl - cl).astype(np.float64)
     apq = np.zeros((3, 9))
     transform = np.zeros((3, 9))
-    apq3 = np.einsum("i,ij,ik->jk", m, d, q)
+    apq3 = np.einsum("i,ij,ik->jk", w, d, q)
     rot = polar_rotation(apq3)
+    paper = obj.fit == "mueller2005"
     if obj.model == RIGID:
         apq[:, :3] = apq3
         transform[:, :3] = rot
     elif obj.model == LINEAR:
         apq[:, :3] = apq3
-        a = nearest_volume_preserving(apq3 @ obj.aqq_inv, obj.aqq)
-        a = rot if a is None else a
+        a0 = apq3 @ obj.aqq_inv
+        if paper:
+            det = np.linalg.det(a0)
+            a = a0 / np.cbrt(det) if det > MUELLER_DET_MIN else rot
+        else:
+            a = nearest_volume_preserving(a0, obj.aqq)
+            a = rot if a is None else a
         transform[:, :3] = obj.beta * a + (1.0 - obj.beta) * rot
     elif obj.model == QUADRATIC:
-        qt = quad_coords(q, obj.size)
-        apq = np.einsum("i,ij,ik->jk", m, d, qt)
-        a = quadratic_fit(d, qt - m @ qt / m.sum(), m)
-        a0 = apq3 @ obj.aqq_inv
-        a_star = nearest_volume_preserving(a0, obj.aqq)
-        if a_star is not None:
-            a[:, :3] += a_star - a0
-        else:
-            a = np.zeros((3, 9))
-            a[:, :3] = rot
+        qt = quad_coords(obj.q, obj.size)
+        apq = np.einsum("i,ij,ik->jk", w, d, qt)
         rot9 = np.zeros((3, 9))
         rot9[:, :3] = rot
+        if paper:
+            a = quadratic_fit(d, qt, w)
+            det = np.linalg.det(a[:, :3])
+            if det > MUELLER_DET_MIN:
+                a[:, :3] /= np.cbrt(det)
+            else:
+                a = rot9.copy()
+        else:
+            a = quadratic_fit(d, qt - w @ qt / w.sum(), w)
+            a0 = apq3 @ obj.aqq_inv
+            a_star = nearest_volume_preserving(a0, obj.aqq)
+            if a_star is not None:
+                a[:, :3] += a_star - a0
+            else:
+                a = rot9.copy()
         transform = obj.beta * a + (1.0 - obj.beta) * rot9
     else:
         raise ValueError(f"unknown model {obj.model!r}")
@@ -436,11 +481,15 @@ def quadratic_fit(d: np.ndarray, qc: np.ndarray, m: np.ndarray) -> np.ndarray:
 
 
 def goals(obj: RefObject, c: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """Goal positions g = T q + c (T (q~ - q̄~) + c for quadratic objects), [n, 3]."""
+    """Goal positions g = T (q - q̄) + c; quadratic: T (q~ - q̄~) + c, or for mueller2005 with uncentred
+    quadratic terms, [n, 3]."""
     if obj.model == QUADRATIC:
         qt = quad_coords(obj.q, obj.size)
-        return (qt - obj.m @ qt / obj.m.sum()) @ transform.T + c
-    return obj.q @ transform[:, :3].T + c
+        if obj.fit == "mueller2005":
+            qt[:, :3] -= obj.qbar
+            return qt @ transform.T + c
+        return (qt - obj.w @ qt / obj.w.sum()) @ transform.T + c
+    return (obj.q - obj.qbar) @ transform[:, :3].T + c
 
 
 def inertia_about(m: np.ndarray, r: np.ndarray) -> np.ndarray:

@@ -1,13 +1,14 @@
 """Each stage of the substep against the NumPy float64 reference (tests/reference.py).
 
-One mixed batch of eight objects exercises every branch of the step: the
+One mixed batch of thirteen objects exercises every branch of the step: the
 three models, eight meshes (the package's primitives and a trimesh capsule),
 sizes from 4 cm to 1.6 m across, masses from 1 g to 24 kg (mass, density and
 relative vertex weights), poses with rotations, an object 48 m from the
 origin, a per-axis scale, raw alpha, stiffness (one with k h² > 1), damping,
 a squashed linear object (det A = 1.8e-3: the volume-preserving fit far
 from the least-squares one), a
-mirrored one (det A_pq < 0), quadratic bending, pinned vertices and ground
+mirrored one (det A_pq < 0), quadratic bending, the paper's fit (mueller2005,
+one squashed below det A = 0.01), pinned vertices as points and clamped, and ground
 contacts that bounce, that do not (slower than the bounce speed), whose
 friction stops the tangential motion or not. Positions are deformed
 non-uniformly and velocities are random, so that no term of the update is zero.
@@ -132,9 +133,10 @@ ICO1 = make_primitive("icosphere", radius=0.25, subdivisions=1)
 UV_WEIGHTS = np.random.default_rng(1).uniform(0.5, 2.0, UV_SPHERE.n_vertices)
 
 SQUASHED, MIRRORED = 4, 5  # objects of the batch below
+PAPER_SQUASHED = 10  # the mueller2005 copy of SQUASHED: det A < 0.01, its goal is R
 # The squashed object's fit has det A below this: far from volume-preserving.
 CRUSHED_DET = 5.0e-3
-BENT = (2, 3, 7)
+BENT = (2, 3, 7, 9)
 
 
 def mixed_batch(low_object_height: float = 0.5) -> list[ref.ObjectSpec]:
@@ -194,6 +196,7 @@ def mixed_batch(low_object_height: float = 0.5) -> list[ref.ObjectSpec]:
             mass=5.0,
             position=(0.0, 3.0, 2.0),
             pinned=[41, 31, 34, 37],
+            pin="point",
         ),
         S(
             TM_CAPSULE_V,
@@ -202,6 +205,7 @@ def mixed_batch(low_object_height: float = 0.5) -> list[ref.ObjectSpec]:
             mass=1e-3,
             position=(-3.0, -3.0, 0.3),
             pinned=[5, 9],
+            pin="point",
         ),
         S(
             ICO1.vertices,
@@ -211,6 +215,53 @@ def mixed_batch(low_object_height: float = 0.5) -> list[ref.ObjectSpec]:
             position=(3.0, -1.0, 0.15),
             rotation=ref.axis_angle((0.3, 1.0, 0.2), 2.5),
             velocity=(0.8, 0.0, 0.0),
+        ),
+        # The paper's fit (mueller2005) beside the conservative one: linear, quadratic
+        # (bent, far from the origin), and a squashed linear object below det A = 0.01.
+        S(
+            ICO2.vertices,
+            ICO2.faces,
+            Material("linear", stiffness=400.0, beta=0.6, damping=0.5, fit="mueller2005"),
+            mass=1.5,
+            position=(-0.5, 1.5, 1.0),
+            rotation=(0.1, 0.3, -0.2, 0.9),
+            angular_velocity=(0.5, -1.0, 2.0),
+        ),
+        S(
+            CAPSULE.vertices,
+            CAPSULE.faces,
+            Material("quadratic", stiffness=900.0, beta=0.7, fit="mueller2005"),
+            mass=0.4,
+            position=(-30.0, 20.0, 8.0),
+            rotation=(0.0, 0.7, 0.0, 0.7),
+            angular_velocity=(0.0, 2.0, 1.0),
+        ),
+        S(
+            UV_SPHERE.vertices,
+            UV_SPHERE.faces,
+            Material("linear", stiffness=5000.0, beta=0.8, fit="mueller2005"),
+            mass=0.01,
+            position=(-2.5, -1.0, 1.0),
+        ),
+        # Clamped pins (the default): a linear box held by one end face, and a quadratic
+        # capsule by one cap vertex (a pivot).
+        S(
+            BOX.vertices,
+            BOX.faces,
+            Material("linear", stiffness=700.0, beta=0.5, damping=1.0),
+            mass=2.0,
+            position=(1.5, 2.5, 1.5),
+            rotation=ref.axis_angle((0, 1, 1), 0.4),
+            pinned=np.flatnonzero(BOX.vertices[:, 0] < -0.299),
+        ),
+        S(
+            CAPSULE.vertices,
+            CAPSULE.faces,
+            Material("quadratic", stiffness=500.0, beta=0.6),
+            mass=0.5,
+            position=(-1.5, -2.5, 1.5),
+            pinned=[0],
+            velocity=(0.0, 1.0, 0.0),
         ),
     ]
 
@@ -235,18 +286,34 @@ def deformed_state(r: ref.RefModel, amplitude: float, rng: np.random.Generator, 
         if k in BENT:
             dn[:, 2] += 3 * amplitude * dn[:, 0] ** 2 / o.size
         dn += rng.normal(0.0, 0.15 * amplitude * o.size, d.shape)
-        if extreme and k == SQUASHED:
+        if extreme and k in (SQUASHED, PAPER_SQUASHED):
             dn[:, 2] *= 0.002
         x[sl] = c + dn
         v[sl] = v0[sl] + rng.normal(0.0, 0.3, d.shape)
     return x, v
 
 
+def conditioning(r: ref.RefModel) -> np.ndarray:
+    """Per object: cond(A_qq) with the fit weights over cond(A_qq) with the masses (>= 1).
+
+    Clamped pins weigh up to PIN_DOMINANCE x more than their group's free
+    vertices, so their rest moments are that much worse conditioned, and every
+    rounding error of the fit grows by it; 1 for objects without clamped pins.
+    """
+    out = []
+    for o in r.objects:
+        plain = np.einsum("i,ij,ik->jk", o.m, o.q, o.q)
+        out.append(max(1.0, np.linalg.cond(o.aqq) / np.linalg.cond(plain)))
+    return np.array(out)
+
+
 def object_scales(r: ref.RefModel, centroids: np.ndarray):
-    """Per object: L + |c| [m] (position scale), M L² [kg m²] (A_pq scale)."""
+    """Per object: L + |c| [m] (position scale), W L² [kg m²] (A_pq scale; W the fit weights' sum),
+    each times the object's :func:`conditioning`."""
+    cond = conditioning(r)
     pos = np.array([o.size + np.linalg.norm(c) for o, c in zip(r.objects, centroids, strict=True)])
-    apq = np.array([o.mass * o.size**2 for o in r.objects])
-    return pos, apq
+    apq = np.array([o.w.sum() * o.size**2 for o in r.objects])
+    return pos * cond, apq * cond
 
 
 def per_vertex(r: ref.RefModel, per_object: np.ndarray) -> np.ndarray:
@@ -330,9 +397,18 @@ def test_batch_covers_every_branch():
     assert np.any(free & (pre.x[:, 2] < GROUND.height) & (vz >= 0)), "no vertex below moving out"
     dets = [np.linalg.det(res.apq[k][:, :3] @ o.aqq_inv) for k, o in enumerate(r.objects)]
     assert 0 < dets[SQUASHED] < CRUSHED_DET and dets[MIRRORED] < 0
-    assert all(d > 0.5 for k, d in enumerate(dets) if k not in (SQUASHED, MIRRORED))
+    assert 0 < dets[PAPER_SQUASHED] < ref.MUELLER_DET_MIN
+    assert all(d > 0.5 for k, d in enumerate(dets) if k not in (SQUASHED, MIRRORED, PAPER_SQUASHED))
+    # Both fits, every model of each; the squashed paper fit's goal map is R.
+    fits = {(o.fit, o.model) for o in r.objects}
+    assert {("mueller2005", ref.LINEAR), ("mueller2005", ref.QUADRATIC)} <= fits
+    assert {("conservative", ref.LINEAR), ("conservative", ref.QUADRATIC)} <= fits
+    np.testing.assert_allclose(res.transform[PAPER_SQUASHED][:, :3], res.rotation[PAPER_SQUASHED], atol=1e-12)
     assert {o.model for o in r.objects} == {ref.RIGID, ref.LINEAR, ref.QUADRATIC}
-    assert sum(o.pinned.sum() for o in r.objects) == 6
+    clamped = np.flatnonzero(BOX.vertices[:, 0] < -0.299)
+    assert sum(o.pinned.sum() for o in r.objects) == 6 + len(clamped) + 1
+    # Two objects' pins are clamped (their fit weights are not their masses), two are points.
+    assert sum(not np.array_equal(o.w, o.m) for o in r.objects) == 2
     # Quadratic objects are really bent: their quadratic goal block is not negligible.
     for k in BENT:
         assert np.abs(res.transform[k][:, 3:]).max() > 0.05
@@ -413,7 +489,7 @@ def test_transform(step_case):
             f"{kind} transform",
             c.diag["transform"],
             c.ref.transform,
-            np.ones(len(models)),
+            conditioning(c.scene.ref),
             tol[c.precision] + rot_tol,
             rows,
         )

@@ -580,9 +580,13 @@ PIN_STEPS = 100
 PIN_CENTROID_TOL = {"float32": 16 * EPS32, "float64": 64 * EPS64}
 
 
+@pytest.mark.parametrize("pin", ["point", "clamp"])
 @pytest.mark.parametrize("precision", PRECISIONS)
-def test_pinned_vertices(make_scene, precision):
-    """Pinned vertices never move, and keep their mass in the centroid (against the reference)."""
+def test_pinned_vertices(make_scene, precision, pin):
+    """Pinned vertices never move, and weigh in the centroid as the reference says (against it).
+
+    ``point``: with their mass; ``clamp``: their mass times the group's pin weight.
+    """
     top = np.flatnonzero(CYLINDER.vertices[:, 2] > 0.3)  # the top ring and pole
     specs = [
         # A hanging linear cylinder, a rigid pendulum pinned at one vertex,
@@ -594,6 +598,7 @@ def test_pinned_vertices(make_scene, precision):
             mass=4.0,
             position=(0.0, 0.0, 2.0),
             pinned=top,
+            pin=pin,
         ),
         ref.ObjectSpec(
             BOX.vertices,
@@ -602,6 +607,7 @@ def test_pinned_vertices(make_scene, precision):
             position=(2.0, 0.0, 1.0),
             rotation=ref.axis_angle((0, 1, 0), 0.5),
             pinned=[0],
+            pin=pin,
             angular_velocity=(0.0, 0.0, 2.0),
         ),
         ref.ObjectSpec(
@@ -611,6 +617,7 @@ def test_pinned_vertices(make_scene, precision):
             position=(-2.0, 0.0, 1.0),
             rotation=ref.axis_angle((1, 0, 0), 1.2),
             pinned=[0, CAPSULE.n_vertices - 1],
+            pin=pin,
             velocity=(0.0, 1.0, 0.0),
         ),
     ]
@@ -627,7 +634,7 @@ def test_pinned_vertices(make_scene, precision):
         x, v = scene.get_state(state)
         np.testing.assert_array_equal(x[pinned], x0[pinned])
         np.testing.assert_array_equal(v[pinned], 0.0)
-        # The centroid counts the pinned masses (the reference does).
+        # The centroid counts the pinned masses (the reference does), clamped ones weighted.
         for k, o in enumerate(scene.ref.objects):
             scale = o.size + np.linalg.norm(r.centroid[k])
             assert np.abs(diag["centroid"][k] - r.centroid[k]).max() <= tol * scale, f"object {k}"

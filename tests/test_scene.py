@@ -338,6 +338,14 @@ BAD = [
     ("mass-and-density", BOX + "mass = 1\ndensity = 1000\n", "objects[0].density", "not both"),
     ("stiffness-and-alpha", BOX + "stiffness = 1e4\nalpha = 0.1\n", "objects[0].alpha", "not both"),
     ("unknown-model", BOX + 'model = "elastic"\n', "objects[0].model", '"rigid", "linear", "quadratic"'),
+    ("unknown-fit", BOX + 'fit = "mueller"\n', "objects[0].fit", '"conservative", "mueller2005"'),
+    (
+        "unknown-pin",
+        BOX + 'pinned = { indices = [0] }\npin = "hinge"\n',
+        "objects[0].pin",
+        '"clamp", "point"',
+    ),
+    ("pin-without-pinned", BOX + 'pin = "point"\n', "objects[0].pin", "give pinned"),
     ("beta-above-one", BOX + "beta = 1.5\n", "objects[0].beta", "must be in [0, 1], got 1.5"),
     ("beta-negative", BOX + "beta = -0.1\n", "objects[0].beta", "must be in [0, 1]"),
     ("alpha-zero", BOX + "alpha = 0\n", "objects[0].alpha", "must be > 0"),
@@ -589,6 +597,23 @@ def test_clusters_and_plasticity_reach_the_model(tmp_path):
     assert obj.plasticity == Plasticity(yield_strain=0.1, creep=5.0, max_strain=0.3)
     model = scene.build(device="cpu")
     assert model.group_count == 2 and model.has_clusters and model.has_plasticity
+
+
+def test_fit_and_pin_reach_the_model(tmp_path):
+    text = (
+        '[[objects]]\nmesh = { primitive = "box", subdivisions = 2 }\nmodel = "quadratic"\n'
+        'fit = "mueller2005"\npinned = { indices = [0, 1, 2] }\n'
+        '[[objects]]\nmesh = { primitive = "box", subdivisions = 2 }\n'
+        'pinned = { indices = [0, 1, 2] }\npin = "point"\n'
+    )
+    scene = load_scene(write(tmp_path, text))
+    a, b = scene.objects
+    assert a.material.fit == "mueller2005" and a.pin == "clamp"
+    assert b.material.fit == "conservative" and b.pin == "point"
+    model = scene.build(device="cpu")
+    assert model.has_mueller2005 and model.host_object_fit.tolist() == [1, 0]
+    weights = model.group_pin_weight.numpy()
+    assert weights[0] > 1e3 and weights[1] == 1.0
 
 
 def test_bad_mesh_files(tmp_path):
