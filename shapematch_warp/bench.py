@@ -4,8 +4,9 @@ Run as ``shapematch bench``. Every row is
 measured in one process against two baselines run alternately with it
 (machines here are noisy, so ratios are the figures to compare):
 
-- ``numpy``: the same substep as vectorised NumPy (objects of equal size
-  stacked into [objects, vertices, 3] arrays, batched SVD), float32;
+- ``numpy``: the substep of the paper's fit (``fit = "mueller2005"``) as
+  vectorised NumPy (objects of equal size stacked into [objects, vertices, 3]
+  arrays, batched SVD), float32; the solver rows run the default fit;
 - ``stream``: a Warp kernel that only streams the per-vertex arrays a
   substep must touch (the memory floor), sharded over the same threads.
 
@@ -15,11 +16,15 @@ A row's throughput is the best of several repetitions of one frame
 ``--features`` measures instead what compiling out unused features is worth:
 the same feature-free objects (no ground, colliders, pins, clusters,
 plasticity or collisions) with the kernel variant the Solver picks for them,
-with the variant that has every step-kernel feature flag on (features
+with the variant that has every step-kernel feature flag on but the fit (features
 present but inert: a ground and a static sphere collider far below, no
 pinned vertex, one group per object, no plastic flow), launched the same
 way, and with that plus object-object collisions switched on (the contact
 stage runs every substep, objects 1.2 m apart never touch).
+
+``--fits`` measures the two goal fits (``Material(fit=...)``) of the linear
+and quadratic models on the same objects, alternately: the default
+``conservative`` and the paper's ``mueller2005``.
 """
 
 from __future__ import annotations
@@ -65,13 +70,14 @@ def build_icospheres(
     clusters: int = 1,
     inert: bool = False,
     collisions: bool = False,
+    fit: str = "conservative",
 ):
     """``count`` icospheres in a grid above the ground, one model for all.
 
     ``clusters`` > 1 cuts each into n x n x n overlapping groups, n = round(cbrt(clusters)).
     ``inert`` adds a ground and a static sphere collider 1000 km below, which
     nothing reaches; ``collisions`` switches object-object contact on (the
-    spheres, 1.2 m apart, never touch).
+    spheres, 1.2 m apart, never touch). ``fit``: the material's goal fit.
     """
     mesh = make_primitive("icosphere", subdivisions=subdivisions, radius=0.5)
     n = round(clusters ** (1.0 / 3.0))
@@ -85,7 +91,7 @@ def build_icospheres(
     if collisions:
         b.set_collisions(thickness=0.01, resolution=16)
     side = math.ceil(math.sqrt(count))
-    mat = Material(model=model, stiffness=1.0e4, beta=0.5, damping=1.0)
+    mat = Material(model=model, stiffness=1.0e4, beta=0.5, damping=1.0, fit=fit)
     for k in range(count):
         b.add_object(
             mesh.vertices, mesh.faces, mat, position=(1.2 * (k % side), 1.2 * (k // side), 2.0), clusters=spec
@@ -224,6 +230,35 @@ def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str,
     return row
 
 
+def _alternate(
+    models, substeps: int, repeats: int, polar: str, threads: int | None, check=None
+) -> list[float]:
+    """Best throughput of each model's Solver [vertex-steps/s], measured in turns under the same load.
+
+    ``check``, if given, is called with the Solvers before anything is measured.
+    """
+    dt = 1.0 / (60 * substeps)
+    runs = []
+    for model in models:
+        solver = Solver(model, dt, polar=polar, threads=threads)
+        state, contacts = model.state(), model.contacts()
+        solver.advance(state, substeps, contacts)  # capture the graph and warm up
+        runs.append((solver, state, contacts, model))
+    if check is not None:
+        check([r[0] for r in runs])
+    rates = [[] for _ in runs]
+    for _ in range(3):
+        for k, (solver, state, contacts, model) in enumerate(runs):
+            state.assign(model.state())
+            vs = model.vertex_count * substeps
+            rates[k].append(
+                _best_rate(lambda s=solver, st=state, c=contacts: s.advance(st, substeps, c), vs, repeats)
+            )
+    for solver, *_ in runs:
+        solver.close()
+    return [max(r) for r in rates]
+
+
 @dataclass
 class FeatureRow:
     """Throughput [vertex-steps/s] of feature-free objects with the bare and the all-features kernel."""
@@ -267,34 +302,42 @@ def measure_features(
     def build(**kw):
         return build_icospheres(row.objects, subdiv, row.model, ground=False, **kw)
 
-    bare_model = build()
     models = (
-        bare_model,
+        build(),
         with_inert_features(build(inert=True)),
         with_inert_features(build(inert=True, collisions=True)),
     )
-    dt = 1.0 / (60 * substeps)
-    runs = []
-    for model in models:
-        solver = Solver(model, dt, polar=polar, threads=threads)
-        state, contacts = model.state(), model.contacts()
-        solver.advance(state, substeps, contacts)  # capture the graph and warm up
-        runs.append((solver, state, contacts, model))
-    f0, f1, f2 = (r[0].features for r in runs)
-    assert not (f0.ground or f0.colliders or f0.pins or f0.clusters or f0.plasticity or f0.collisions)
-    assert f1.ground and f1.colliders and f1.pins and f1.clusters and f1.plasticity and not f1.collisions
-    assert f2.collisions
-    vs = bare_model.vertex_count * substeps
-    rates = [[], [], []]
-    for _ in range(3):  # alternate, so that all see the same machine load
-        for k, (solver, state, contacts, model) in enumerate(runs):
-            state.assign(model.state())
-            rates[k].append(
-                _best_rate(lambda s=solver, st=state, c=contacts: s.advance(st, substeps, c), vs, repeats)
-            )
-    row.bare, row.all_features, row.with_collisions = (max(r) for r in rates)
-    for solver, *_ in runs:
-        solver.close()
+
+    def check(solvers):
+        f0, f1, f2 = (s.features for s in solvers)
+        assert not (f0.ground or f0.colliders or f0.pins or f0.clusters or f0.plasticity or f0.collisions)
+        assert f1.ground and f1.colliders and f1.pins and f1.clusters and f1.plasticity and not f1.collisions
+        assert f2.collisions
+
+    row.bare, row.all_features, row.with_collisions = _alternate(
+        models, substeps, repeats, polar, threads, check
+    )
+    return row
+
+
+@dataclass
+class FitRow:
+    """Throughput [vertex-steps/s] of the same objects with each goal fit."""
+
+    name: str
+    objects: int
+    vertices_per_object: int
+    model: str
+    conservative: float = math.nan
+    mueller2005: float = math.nan
+
+
+def measure_fits(row: FitRow, substeps: int, repeats: int, polar: str, threads: int | None) -> FitRow:
+    """Fills ``row``: the conservative and the mueller2005 fit, measured alternately."""
+    subdiv = {42: 1, 162: 2, 642: 3}[row.vertices_per_object]
+    fits = ("conservative", "mueller2005")
+    models = [build_icospheres(row.objects, subdiv, row.model, fit=f) for f in fits]
+    row.conservative, row.mueller2005 = _alternate(models, substeps, repeats, polar, threads)
     return row
 
 
@@ -346,6 +389,21 @@ def format_feature_table(rows: list[FeatureRow]) -> str:
     return "\n".join(lines)
 
 
+def format_fit_table(rows: list[FitRow]) -> str:
+    """Markdown table of the fit comparison rows."""
+    lines = [
+        "| case | objects x vertices | model | conservative [M vertex-steps/s] | mueller2005 [M/s] "
+        "| mueller2005 / conservative |",
+        "|---|---|---|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.name} | {r.objects} x {r.vertices_per_object} | {r.model} | {r.conservative / 1e6:.1f} "
+            f"| {r.mueller2005 / 1e6:.1f} | {r.mueller2005 / r.conservative:.2f} |"
+        )
+    return "\n".join(lines)
+
+
 def format_table(rows: list[Row]) -> str:
     """Markdown table of the rows."""
     lines = [
@@ -390,6 +448,11 @@ def main(argv: list[str] | None = None) -> int:
         help="compare the feature-free kernel with the all-features one on feature-free objects",
     )
     p.add_argument(
+        "--fits",
+        action="store_true",
+        help="compare the two goal fits (conservative, mueller2005) of the linear and quadratic models",
+    )
+    p.add_argument(
         "--markdown",
         action="store_true",
         help="print a BENCHMARKS.md section: a heading, how and where it was measured, the table",
@@ -405,6 +468,22 @@ def main(argv: list[str] | None = None) -> int:
     if args.objects is not None:
         big = small = args.objects
     models = ("rigid", "linear", "quadratic")
+    if args.fits:
+        fit_rows = [FitRow("large objects", big, 642, m) for m in models[1:]] + [
+            FitRow("many small objects", small, 42, m) for m in models[1:]
+        ]
+        if args.only:
+            fit_rows = [r for r in fit_rows if args.only in r.name]
+        print(f"device {wp.get_device()}, polar {args.polar}, {args.substeps} substeps", file=sys.stderr)
+        for r in fit_rows:
+            measure_fits(r, args.substeps, args.repeats, args.polar, args.threads)
+            print(
+                f"  {r.name}: {r.objects} x {r.vertices_per_object} {r.model}: "
+                f"{r.conservative / 1e6:.1f} M/s conservative, {r.mueller2005 / 1e6:.1f} M/s mueller2005",
+                file=sys.stderr,
+            )
+        _print(args, "The two goal fits", format_fit_table(fit_rows), argv)
+        return 0
     if args.features:
         frows = [FeatureRow("large objects", big, 642, m) for m in models] + [
             FeatureRow("many small objects", small, 42, m) for m in models

@@ -13,7 +13,8 @@ For each scene:
 2. runs over every knob, alone and in combination: substeps per frame
    (1, 2, 4, ..., 32) x the arithmetic (precision, polar decomposition and
    its iterations, ``accumulate64``); and, each against its own reference,
-   every object's model overridden (rigid, linear, quadratic). Clusters
+   every object's model overridden (rigid, linear, quadratic), and every
+   object's goal fit (``fit``: conservative, mueller2005). Clusters
    are a knob only where a scene has them (scene files have none yet);
 3. per run: wall time per simulated second and vertex-steps/s (the median
    frame, so that a busy machine's spikes do not count; the first frame,
@@ -65,6 +66,9 @@ __all__ = [
     "with_model",
 ]
 
+FITS = ("conservative", "mueller2005")
+"""The goal fits measured as an override (:class:`~shapematch_warp.builder.Material`'s ``fit``)."""
+
 SUBSTEPS = (1, 2, 4, 8, 16, 32)
 """Substeps per frame of the measured runs."""
 
@@ -94,6 +98,7 @@ class Knobs:
         polar_iterations: iterations of ``"iterative"``.
         accumulate64: float64 arithmetic on float32 storage (Solver keyword).
         model: every object's model replaced by this one, or None for the scene's.
+        fit: every object's goal fit replaced by this one, or None for the scene's.
     """
 
     substeps: int
@@ -102,6 +107,17 @@ class Knobs:
     polar_iterations: int = 4
     accumulate64: bool = True
     model: str | None = None
+    fit: str | None = None
+
+    @property
+    def variant(self) -> tuple[str | None, str | None]:
+        """The scene overrides (model, fit): runs of one variant share a reference."""
+        return self.model, self.fit
+
+    @property
+    def overrides(self) -> str:
+        """The overrides in one short label (``scene``: none)."""
+        return " ".join(filter(None, self.variant)) or "scene"
 
     @property
     def arithmetic(self) -> str:
@@ -114,8 +130,8 @@ class Knobs:
     @property
     def label(self) -> str:
         """Every knob in one short label."""
-        model = f" {self.model}" if self.model else ""
-        return f"{self.substeps:>2} sub {self.arithmetic}{model}"
+        extra = f" {self.overrides}" if any(self.variant) else ""
+        return f"{self.substeps:>2} sub {self.arithmetic}{extra}"
 
 
 # The arithmetic settings measured at every substep count: (precision, polar,
@@ -225,7 +241,7 @@ class SceneReport:
     vertices: int
     frames: int
     fps: float
-    references: dict[str | None, Reference]
+    references: dict[tuple[str | None, str | None], Reference]
     runs: list[RunResult] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
@@ -250,12 +266,13 @@ def subset_scene(scene: Scene, max_objects: int) -> Scene:
     return dataclasses.replace(scene, objects=[o for o in scene.objects if id(o) in kept][:max_objects])
 
 
-def with_model(scene: Scene, model: str | None) -> Scene:
-    """``scene`` with every object's model replaced by ``model`` (None: unchanged)."""
-    if model is None:
+def with_model(scene: Scene, model: str | None, fit: str | None = None) -> Scene:
+    """``scene`` with every object's model and goal fit replaced (None: unchanged)."""
+    change = {k: v for k, v in (("model", model), ("fit", fit)) if v is not None}
+    if not change:
         return scene
     objects = [
-        dataclasses.replace(o, material=dataclasses.replace(o.material, model=model)) for o in scene.objects
+        dataclasses.replace(o, material=dataclasses.replace(o.material, **change)) for o in scene.objects
     ]
     return dataclasses.replace(scene, objects=objects)
 
@@ -268,7 +285,7 @@ def _configured(scene: Scene, knobs: Knobs) -> Scene:
         polar=knobs.polar,
         polar_iterations=knobs.polar_iterations,
     )
-    return dataclasses.replace(with_model(scene, knobs.model), simulation=sim)
+    return dataclasses.replace(with_model(scene, *knobs.variant), simulation=sim)
 
 
 def simulate(
@@ -447,7 +464,7 @@ def pareto_front(runs: Sequence[RunResult]) -> list[RunResult]:
 
 
 def _plan(scene: Scene, quick: bool) -> list[Knobs]:
-    """The runs of one scene: arithmetic x substeps, then models x substeps."""
+    """The runs of one scene: arithmetic x substeps, then models x substeps, then fits x substeps."""
     if quick:
         return [
             Knobs(n, p, polar, it, acc)
@@ -460,6 +477,11 @@ def _plan(scene: Scene, quick: bool) -> list[Knobs]:
         # Overriding every object with the model they all have already is the scene itself.
         if scene_models != {model}:
             runs += [Knobs(n, model=model) for n in SUBSTEPS]
+    scene_fits = {o.material.fit for o in scene.objects if o.material.model != "rigid"}
+    for fit in FITS:
+        # The fit matters only to deformable objects; a scene of rigid ones has one answer.
+        if scene_fits and scene_fits != {fit}:
+            runs += [Knobs(n, fit=fit) for n in SUBSTEPS]
     return runs
 
 
@@ -503,10 +525,10 @@ def measure_scene(
     report.notes.append("the scene has no clusters: the cluster-count knob is not measured")
     plan = _plan(scene, quick)
     log(f"{name}: {report.objects} objects, {report.vertices} vertices, {frames} frames, {len(plan)} runs")
-    for model in dict.fromkeys(k.model for k in plan):
-        log(f"  reference ({model or 'scene models'})")
-        report.references[model] = reference_run(
-            with_model(scene, model),
+    for variant in dict.fromkeys(k.variant for k in plan):
+        log(f"  reference ({_variant_label(variant)})")
+        report.references[variant] = reference_run(
+            with_model(scene, *variant),
             frames,
             start=ref_start,
             max_substeps=ref_max,
@@ -520,7 +542,7 @@ def measure_scene(
             name,
             scene,
             knobs,
-            report.references[knobs.model],
+            report.references[knobs.variant],
             frames,
             size,
             device=device,
@@ -529,17 +551,23 @@ def measure_scene(
         report.runs.append(r)
         cost = f"{r.seconds_per_second:8.4f} s/s"
         log(f"  {knobs.label:<34} {cost}  rms {r.rms_error:.3g}  max {r.max_error:.3g}")
-    for model in dict.fromkeys(k.model for k in plan):
-        for r in pareto_front([r for r in report.runs if r.knobs.model == model]):
+    for variant in dict.fromkeys(k.variant for k in plan):
+        for r in pareto_front([r for r in report.runs if r.knobs.variant == variant]):
             r.pareto = True
     return report
+
+
+def _variant_label(variant: tuple[str | None, str | None]) -> str:
+    model, fit = variant
+    what = [f"every object {model}" if model else "", f"every fit {fit}" if fit else ""]
+    return ", ".join(filter(None, what)) or "scene models"
 
 
 # ---------------------------------------------------------------------------
 # Output
 
 CSV_FIELDS = (
-    "scene", "substeps", "precision", "polar", "polar_iterations", "accumulate64", "model",
+    "scene", "substeps", "precision", "polar", "polar_iterations", "accumulate64", "model", "fit",
     "seconds_per_simulated_second", "vertex_steps_per_second", "rms_error", "max_error",
     "first_contact_rms_error", "first_contact_max_error", "max_k_h2", "alpha_saturated", "pareto",
 )  # fmt: skip
@@ -558,6 +586,7 @@ def write_csv(reports: Sequence[SceneReport], path: Path) -> None:
                 w.writerow(
                     [
                         r.scene, k.substeps, k.precision, k.polar, iters, acc, k.model or "scene",
+                        k.fit or "scene",
                         f"{r.seconds_per_second:.6g}", f"{r.vertex_steps_per_second:.6g}",
                         f"{r.rms_error:.6g}", f"{r.max_error:.6g}", f"{r.contact_rms:.6g}",
                         f"{r.contact_max:.6g}", f"{r.kh2_max:.4g}", r.saturated, r.pareto,
@@ -590,8 +619,8 @@ def markdown(reports: Sequence[SceneReport], *, threads: int | None, plot: str |
     for rep in reports:
         lines += [f"## {rep.name}: {rep.objects} objects, {rep.vertices} vertices, {rep.frames} frames", ""]
         lines += [f"- {n}" for n in rep.notes]
-        for model, ref in rep.references.items():
-            what = "scene models" if model is None else f"every object {model}"
+        for variant, ref in rep.references.items():
+            what = _variant_label(variant)
             state = "converged" if ref.converged else "stopped at the cap"
             hist = ", ".join(f"{n}: {c:.2g} ({r:.2g})" for n, c, r in ref.history)
             contact = (
@@ -605,14 +634,15 @@ def markdown(reports: Sequence[SceneReport], *, threads: int | None, plot: str |
             )
         lines += [
             "",
-            "| substeps | arithmetic | model | s per sim. s | M vertex-steps/s | RMS error | max error "
+            "| substeps | arithmetic | overrides | s per sim. s | M vertex-steps/s | RMS error | max error "
             "| contact RMS | contact max | k h² | |",
             "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
         ]
-        for r in sorted(rep.runs, key=lambda r: (r.knobs.model or "", r.seconds_per_second)):
+        order = sorted(rep.runs, key=lambda r: (r.knobs.model or "", r.knobs.fit or "", r.seconds_per_second))
+        for r in order:
             flags = " ".join(f for f, on in (("**P**", r.pareto), ("sat", r.saturated)) if on)
             lines.append(
-                f"| {r.knobs.substeps} | {r.knobs.arithmetic} | {r.knobs.model or 'scene'} "
+                f"| {r.knobs.substeps} | {r.knobs.arithmetic} | {r.knobs.overrides} "
                 f"| {_g(r.seconds_per_second)} | {_g(r.vertex_steps_per_second / 1e6)} | {_g(r.rms_error)} "
                 f"| {_g(r.max_error)} | {_g(r.contact_rms)} | {_g(r.contact_max)} | {_g(r.kh2_max, 2)} "
                 f"| {flags} |"
@@ -639,7 +669,7 @@ def plot(reports: Sequence[SceneReport], path: Path) -> bool:
     for ax in axes.flat[len(reports) :]:
         ax.set_visible(False)
     for ax, rep in zip(axes.flat, reports, strict=False):
-        runs = [r for r in rep.runs if r.knobs.model is None and math.isfinite(r.rms_error)]
+        runs = [r for r in rep.runs if not any(r.knobs.variant) and math.isfinite(r.rms_error)]
         families = list(dict.fromkeys(r.knobs.arithmetic for r in runs))
         cmap = plt.get_cmap("tab10")
         for i, fam in enumerate(families):

@@ -85,6 +85,18 @@ def test_subset_scene_takes_evenly_from_each_table():
 def test_with_model_overrides_every_object():
     scene = tradeoff.with_model(parse_scene(SCENE), "rigid")
     assert {o.material.model for o in scene.objects} == {"rigid"}
+    paper = tradeoff.with_model(parse_scene(SCENE), None, "mueller2005")
+    assert {o.material.fit for o in paper.objects} == {"mueller2005"}
+    assert [o.material.model for o in paper.objects] == [o.material.model for o in parse_scene(SCENE).objects]
+
+
+def test_plan_measures_the_other_fit_against_its_own_reference():
+    """Every substep count once more with the fit the scene does not use; each fit its own variant."""
+    plan = tradeoff._plan(parse_scene(SCENE), quick=False)
+    paper = [k for k in plan if k.fit == "mueller2005"]
+    assert [k.substeps for k in paper] == list(tradeoff.SUBSTEPS)
+    assert {k.variant for k in paper} == {(None, "mueller2005")}
+    assert not any(k.fit == "conservative" for k in plan)
 
 
 def test_presets_are_complete_and_ordered():

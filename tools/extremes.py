@@ -115,12 +115,15 @@ class Case:
         make: builds the :class:`Setup`.
         known_issue: why the case is expected to fail (an engine limitation
             with a measured figure), or None.
+        paper_issue: why the case fails with fit = "mueller2005" (the paper's
+            equations; a measured figure), or None.
     """
 
     name: str
     what: str
     make: Callable[[], Setup]
     known_issue: str | None = None
+    paper_issue: str | None = None
 
 
 @dataclass
@@ -187,9 +190,18 @@ def _drop(
     return b
 
 
+# The fit every case's deformable materials use while it is built (see run_case).
+_FIT = ["conservative"]
+
+
+def _mat(model: str, **kwargs) -> Material:
+    """A material with the fit of the run (``run_case(fit=...)``)."""
+    return Material(model, fit=_FIT[0], **kwargs)
+
+
 def _mats(**kwargs) -> list[Material]:
     """One material per model with the given parameters."""
-    return [Material(model, **kwargs) for model in MODELS]
+    return [_mat(model, **kwargs) for model in MODELS]
 
 
 def _mirrored(model, x0, v0):
@@ -216,7 +228,7 @@ def _far_pair(offset, gravity, ground, velocity, angular_velocity):
         b.add_object(
             ICO2.vertices,
             ICO2.faces,
-            Material("quadratic", stiffness=1.0e4, beta=0.5),
+            _mat("quadratic", stiffness=1.0e4, beta=0.5),
             position=position,
             rotation=TILT,
             scale=2.0,
@@ -268,7 +280,7 @@ CASES: list[Case] = [
         "beta_0",
         "beta = 0 (goals rigid), linear and quadratic, undamped, dropped",
         lambda: Setup(
-            _drop(ICO2.vertices, ICO2.faces, [Material(m, stiffness=1e4, beta=0.0) for m in MODELS[1:]]),
+            _drop(ICO2.vertices, ICO2.faces, [_mat(m, stiffness=1e4, beta=0.0) for m in MODELS[1:]]),
             1.0 / 480,
             1440,
         ),
@@ -277,7 +289,7 @@ CASES: list[Case] = [
         "beta_1_quadratic",
         "beta = 1 (goals fully deformable), quadratic, undamped, dropped",
         lambda: Setup(
-            _drop(ICO2.vertices, ICO2.faces, [Material("quadratic", stiffness=1e4, beta=1.0)]),
+            _drop(ICO2.vertices, ICO2.faces, [_mat("quadratic", stiffness=1e4, beta=1.0)]),
             1.0 / 480,
             1440,
         ),
@@ -286,7 +298,7 @@ CASES: list[Case] = [
         "beta_1_linear",
         "beta = 1 (goals fully deformable), linear, undamped, dropped",
         lambda: Setup(
-            _drop(ICO2.vertices, ICO2.faces, [Material("linear", stiffness=1e4, beta=1.0)]), 1.0 / 480, 1440
+            _drop(ICO2.vertices, ICO2.faces, [_mat("linear", stiffness=1e4, beta=1.0)]), 1.0 / 480, 1440
         ),
     ),
     Case(
@@ -296,7 +308,7 @@ CASES: list[Case] = [
             _drop(
                 ICO2.vertices,
                 ICO2.faces,
-                [Material("linear", stiffness=3e3, beta=0.8)],
+                [_mat("linear", stiffness=3e3, beta=0.8)],
                 height=1.0,
                 gravity=NO_GRAVITY,
                 velocity=(0.0, 0.0, -8.0),
@@ -434,7 +446,7 @@ CASES: list[Case] = [
         "box_corners_quadratic",
         "the 8 corners of a box, quadratic (Ã_qq rank 7), beta 0.5 and 1, dropped",
         lambda: Setup(
-            _drop(CORNERS, None, [Material("quadratic", stiffness=1e4, beta=b) for b in (0.5, 1.0)]),
+            _drop(CORNERS, None, [_mat("quadratic", stiffness=1e4, beta=b) for b in (0.5, 1.0)]),
             1.0 / 480,
             960,
         ),
@@ -528,7 +540,7 @@ CASES: list[Case] = [
             _drop(
                 BOX.vertices,
                 BOX.faces,
-                [Material(m, stiffness=1e4, beta=0.5) for m in MODELS[1:]],
+                [_mat(m, stiffness=1e4, beta=0.5) for m in MODELS[1:]],
                 height=5.0,
                 clusters=Clusters(count=(2, 2, 2)),
             ),
@@ -542,6 +554,28 @@ CASES: list[Case] = [
         lambda: Setup(_plastic_builder(), 1.0 / 480, 1440),
     ),
 ]
+
+
+# The cases that fail with fit = "mueller2005", the paper's equations (strict
+# xfails in tests/test_extremes.py), each with what it measured: the energy
+# the non-conservative A / cbrt(det A) pumps in, and the momentum that the
+# uncentred quadratic goals carry.
+PAPER_ISSUES = {
+    "beta_1_quadratic": "the paper's quadratic fit pumps energy: 3.8e7 of its scale, it leaves its bound",
+    "beta_1_linear": "A / cbrt(det A) is no minimiser: energy grows 4.8e4 of its scale, it leaves its bound",
+    "linear_beta_0.8_impact": "after the impact energy grows 399 of its scale",
+    "drop_100m": "after the 45 m/s impact energy grows 1.6 (linear) and 5.2 (quadratic) of its scale",
+    "far_10km_drop": "the uncentred quadratic goals amplify float32 rounding: 0.0089 L off float64",
+    "box_corners_quadratic": "beta 1 on the 8 corners: energy grows 2.3e4 of its scale",
+    "mirrored": "from the inverted start energy grows 0.66 of its scale (linear and quadratic)",
+    "rest_100k": "the uncentred quadratic goals carry momentum: the resting quadratic object drifts 3.6 L",
+    "rest_100k_6m": "the uncentred quadratic goals carry momentum: the resting quadratic object drifts 3.6 L",
+    "clusters": "after the 5 m drop energy grows 32 (linear) and 74 (quadratic) of its scale",
+    "plasticity": "energy of the clustered plastic object grows 12 of its scale",
+}
+for _case in CASES:
+    _case.paper_issue = PAPER_ISSUES.get(_case.name)
+assert set(PAPER_ISSUES) <= {c.name for c in CASES}
 
 
 def _crushed_builder() -> ModelBuilder:
@@ -569,7 +603,7 @@ def _plastic_builder() -> ModelBuilder:
         b.add_object(
             BOX.vertices,
             BOX.faces,
-            Material(model, stiffness=1e4, beta=0.5),
+            _mat(model, stiffness=1e4, beta=0.5),
             position=(3.0 * k, 0.0, 2.0),
             rotation=TILT,
             velocity=(0.0, 0.0, -10.0),
@@ -658,10 +692,18 @@ def _run(
         solver.close()
 
 
-def run_case(case: Case) -> Result:
-    """Runs one case and checks every invariant (see the module docstring)."""
+def run_case(case: Case, fit: str = "conservative") -> Result:
+    """Runs one case and checks every invariant (see the module docstring).
+
+    ``fit`` is the goal fit of every linear and quadratic material in the case
+    (:class:`Material`'s ``fit``).
+    """
     t0 = time.perf_counter()
-    setup = case.make()
+    _FIT[0] = fit
+    try:
+        setup = case.make()
+    finally:
+        _FIT[0] = "conservative"
     model = setup.builder.finalize(device="cpu", precision=setup.precision)
     x0, v0 = model.initial_positions.copy(), model.initial_velocities.copy()
     if setup.initial is not None:
@@ -783,24 +825,40 @@ def run_case(case: Case) -> Result:
     )
 
 
-def format_table(results: list[Result]) -> str:
-    """Markdown table of the results."""
+def format_table(results: list[Result], paper: list[Result] | None = None) -> str:
+    """Markdown table of the results.
+
+    ``paper``: the same cases run with fit = "mueller2005", shown as two more columns.
+    """
+    extra = " | mueller2005: passes | mueller2005: max energy growth" if paper else ""
     lines = [
         "| case | what | passes | max energy growth | max penetration [m] | reach | drift / L "
-        "| far shape / L | known issue / failure |",
-        "|---|---|---|---:|---:|---:|---:|---:|---|",
+        f"| far shape / L{extra} | known issue / failure |",
+        "|---|---|---|---:|---:|---:|---:|---:|" + ("---|---:|" if paper else "") + "---|",
     ]
 
     def g(x):
         return "-" if math.isnan(x) else f"{x:.2g}"
 
-    for r in results:
+    def yes(r):
+        return "yes" if r.passed else "**no**"
+
+    for k, r in enumerate(results):
         why = "; ".join(r.failures)
         if r.case.known_issue:
             why = f"known issue: {r.case.known_issue}" + (f" ({why})" if why else " (passes now)")
+        cols = ""
+        if paper:
+            p = paper[k]
+            cols = f" | {yes(p)} | {g(p.energy_growth)}"
+            paper_why = "; ".join(p.failures)
+            if r.case.paper_issue:
+                paper_why = "known issue" + (f" ({paper_why})" if paper_why else " (passes now)")
+            if paper_why:
+                why = "; ".join(filter(None, [why, f"mueller2005: {paper_why}"]))
         lines.append(
-            f"| {r.case.name} | {r.case.what} | {'yes' if r.passed else '**no**'} | {g(r.energy_growth)} "
-            f"| {g(r.penetration)} | {g(r.reach)} | {g(r.drift)} | {g(r.far_shape)} | {why} |"
+            f"| {r.case.name} | {r.case.what} | {yes(r)} | {g(r.energy_growth)} "
+            f"| {g(r.penetration)} | {g(r.reach)} | {g(r.drift)} | {g(r.far_shape)}{cols} | {why} |"
         )
     return "\n".join(lines)
 
@@ -830,17 +888,27 @@ def main(argv: list[str] | None = None) -> int:
         help="also write the table into this Markdown file (between its table markers, text kept)",
     )
     p.add_argument("--only", default=None, help="run only cases whose name contains this")
+    p.add_argument(
+        "--no-paper",
+        action="store_true",
+        help='skip the second run of every case with fit = "mueller2005"',
+    )
     args = p.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
-    results = []
-    for case in CASES:
-        if args.only and args.only not in case.name:
-            continue
-        r = run_case(case)
-        results.append(r)
-        status = "pass" if r.passed else "FAIL"
-        print(f"  {case.name}: {status} energy {r.energy_growth:.3g} ({r.seconds:.1f} s)", file=sys.stderr)
-    table = format_table(results)
+    cases = [c for c in CASES if not args.only or args.only in c.name]
+    fits = ["conservative"] + ([] if args.no_paper else ["mueller2005"])
+    runs: dict[str, list[Result]] = {}
+    for fit in fits:
+        runs[fit] = []
+        for case in cases:
+            r = run_case(case, fit)
+            runs[fit].append(r)
+            status = "pass" if r.passed else "FAIL"
+            print(
+                f"  {case.name} [{fit}]: {status} energy {r.energy_growth:.3g} ({r.seconds:.1f} s)",
+                file=sys.stderr,
+            )
+    table = format_table(runs["conservative"], runs.get("mueller2005"))
     print(table)
     if args.markdown:
         write_markdown(Path(args.markdown), table)
