@@ -463,22 +463,36 @@ def pareto_front(runs: Sequence[RunResult]) -> list[RunResult]:
     return front
 
 
-def _plan(scene: Scene, quick: bool) -> list[Knobs]:
-    """The runs of one scene: arithmetic x substeps, then models x substeps, then fits x substeps."""
+KNOB_FAMILIES = ("arithmetic", "model", "fit")
+"""What ``--knobs`` picks from: the arithmetic settings, the model overrides, the fit overrides."""
+
+
+def _plan(scene: Scene, quick: bool, families: Sequence[str] = KNOB_FAMILIES) -> list[Knobs]:
+    """The runs of one scene: arithmetic x substeps, then models x substeps, then fits x substeps.
+
+    ``families`` (of :data:`KNOB_FAMILIES`) picks which; the default arithmetic
+    at every substep count (the scene as it is) is always measured.
+    """
     if quick:
         return [
             Knobs(n, p, polar, it, acc)
             for n in (1, 4)
             for p, polar, it, acc in (("float32", "svd64", 4, True), ("float32", "svd", 4, False))
         ]
-    runs = [Knobs(n, p, polar, it, acc) for p, polar, it, acc in ARITHMETIC for n in SUBSTEPS]
+    default = Knobs(1)
+    arithmetic = (
+        ARITHMETIC
+        if "arithmetic" in families
+        else ((default.precision, default.polar, default.polar_iterations, default.accumulate64),)
+    )
+    runs = [Knobs(n, p, polar, it, acc) for p, polar, it, acc in arithmetic for n in SUBSTEPS]
     scene_models = {o.material.model for o in scene.objects}
-    for model in MODELS:
+    for model in MODELS if "model" in families else ():
         # Overriding every object with the model they all have already is the scene itself.
         if scene_models != {model}:
             runs += [Knobs(n, model=model) for n in SUBSTEPS]
     scene_fits = {o.material.fit for o in scene.objects if o.material.model != "rigid"}
-    for fit in FITS:
+    for fit in FITS if "fit" in families else ():
         # The fit matters only to deformable objects; a scene of rigid ones has one answer.
         if scene_fits and scene_fits != {fit}:
             runs += [Knobs(n, fit=fit) for n in SUBSTEPS]
@@ -495,6 +509,7 @@ def measure_scene(
     ref_tol: float,
     threads: int | None,
     quick: bool = False,
+    families: Sequence[str] = KNOB_FAMILIES,
     friction: float | None = None,
     device=None,
     log: Callable[[str], None] = print,
@@ -523,7 +538,7 @@ def measure_scene(
             "(evenly from each [[objects]] table)"
         )
     report.notes.append("the scene has no clusters: the cluster-count knob is not measured")
-    plan = _plan(scene, quick)
+    plan = _plan(scene, quick, families)
     log(f"{name}: {report.objects} objects, {report.vertices} vertices, {frames} frames, {len(plan)} runs")
     for variant in dict.fromkeys(k.variant for k in plan):
         log(f"  reference ({_variant_label(variant)})")
@@ -715,6 +730,16 @@ def plot(reports: Sequence[SceneReport], path: Path) -> bool:
     return True
 
 
+def _families(text: str) -> tuple[str, ...]:
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [n for n in names if n not in KNOB_FAMILIES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"expected names of {', '.join(KNOB_FAMILIES)} separated by commas, got {text!r}"
+        )
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     """Measures the trade-off and writes the table (Markdown, CSV) and plot to ``--out``."""
     p = argparse.ArgumentParser(prog="shapematch tradeoff", description=__doc__.split("\n")[0])
@@ -763,6 +788,13 @@ def main(argv: list[str] | None = None) -> int:
         help="replace every scene's ground friction (0: contacts converge in h; see docs/tradeoff.md)",
     )
     p.add_argument("--device", type=device, default=None, help="Warp device (default: Warp's)")
+    p.add_argument(
+        "--knobs",
+        type=_families,
+        default=KNOB_FAMILIES,
+        help="the knobs to measure, of " + ",".join(KNOB_FAMILIES) + " (default all; "
+        "the scene at every substep count always)",
+    )
     p.add_argument("--quick", action="store_true", help="a few runs of a few frames: a smoke test")
     try:
         args = p.parse_args(argv)
@@ -808,6 +840,7 @@ def main(argv: list[str] | None = None) -> int:
             ref_tol=args.ref_tol,
             threads=args.threads,
             quick=args.quick,
+            families=args.knobs,
             friction=args.friction,
             device=args.device,
             log=log,

@@ -37,6 +37,10 @@ BAD = [
     (["tradeoff", "--ref-start", "0"], f"argument --ref-start: {AT_LEAST_1}"),
     (["tradeoff", "--ref-max", "0"], f"argument --ref-max: {AT_LEAST_1}"),
     (["tradeoff", "--threads", "0"], f"argument --threads: {AT_LEAST_1}"),
+    (
+        ["tradeoff", "--knobs", "model,speed"],
+        "argument --knobs: expected names of arithmetic, model, fit separated by commas, got 'model,speed'",
+    ),
     (["tradeoff", "--frames", "0"], f"argument --frames: {AT_LEAST_1}"),
     (["tradeoff", "--objects", "0"], f"argument --objects: {AT_LEAST_1}"),
     (["tradeoff", "--ref-tol", "0"], "argument --ref-tol: must be a finite number > 0"),

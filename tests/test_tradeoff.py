@@ -97,6 +97,9 @@ def test_plan_measures_the_other_fit_against_its_own_reference():
     assert [k.substeps for k in paper] == list(tradeoff.SUBSTEPS)
     assert {k.variant for k in paper} == {(None, "mueller2005")}
     assert not any(k.fit == "conservative" for k in plan)
+    only = tradeoff._plan(parse_scene(SCENE), quick=False, families=("fit",))
+    assert [k for k in only if k.fit is None] == [tradeoff.Knobs(n) for n in tradeoff.SUBSTEPS]
+    assert [k for k in only if k.fit] == paper
 
 
 def test_presets_are_complete_and_ordered():
