@@ -86,7 +86,11 @@ class Clusters:
     by ``overlap`` cell widths on every side into a region, so that
     neighbouring regions share vertices. Each non-empty region is one match
     group; groups with fewer than 4 vertices or no volume (planar, collinear)
-    are merged into their nearest neighbour.
+    are merged into their nearest neighbour. Whatever the mesh and request,
+    an object's groups form one whole: every vertex is in a group, and the
+    groups are connected through links, pairs sharing at least 3 vertices
+    that are not collinear; where they would not be (more cells than vertex
+    layers, no overlap), neighbouring groups grow towards each other.
 
     Attributes:
         cell: cell edge [m], or None.

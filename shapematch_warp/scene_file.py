@@ -62,7 +62,8 @@ default)::
     copies = { count = [10, 10, 1], spacing = 1.2 }    # a grid of copies, see below
     clusters = { count = [4, 1, 1] }   # overlapping match regions (Müller 2005 §4.4); or
     # clusters = { cell = 0.25 }       # cubes of this edge [m]; optional overlap (default 0.5
-    #                           cell widths grown on every side, in [0, 1])
+    #                           cell widths grown on every side, in [0, 1]); the groups always
+    #                           form one whole, neighbours sharing >= 3 non-collinear vertices
     plasticity = { yield = 0.05, creep = 10.0, max = 0.5 }   # plastic flow per group (§4.5):
     #                           yield and max on ‖S - I‖, creep [1/s]
 
