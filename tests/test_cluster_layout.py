@@ -237,18 +237,11 @@ def test_layouts_that_were_linked_stay_as_they_were():
 
 H = 1.0 / 480.0
 FRAMES, SUBSTEPS = 180, 8
+# Stiff enough [1/s²] that an object held together stays well under the
+# limit (a layout of many small clusters is soft); one that falls apart
+# stretches without bound at any stiffness.
+STIFFNESS = 2.0e5
 STRETCH_LIMIT = 1.5
-# Layouts of many small clusters are soft. These two were linked before
-# (the same layout) and stretch beyond 1.5x under these loads, measured
-# linear / quadratic: the icosphere of 642 vertices in 344 groups, hanging
-# 1.44x / 1.50x, dropped 1.87x / 2.03x; the plate in 256 groups, hanging
-# 1.69x / 1.65x. Layouts that fell apart stretched to 16x and more.
-SOFT_LIMIT = {("ico642", (8, 8, 8)): 2.5, ("plate", (16, 16, 1)): 2.5}
-# The slow matrix, overlaps 0 and 1: the most measured was 2.13x (the
-# icosphere of 2562 vertices in 8 x 8 x 8 cells without overlap, a layout
-# repaired here, dropped, linear; 1.44x with overlap 1). Before the repair,
-# the same hanging stretched to 298x.
-SLOW_LIMIT = 2.5
 
 DEFAULT_CASES = (
     [("bar98", (n, 1, 1)) for n in (1, 2, 3, 5, 8, 16, 32)]
@@ -273,9 +266,8 @@ def worst_stretch(cases, model_name, overlap=0.5):
     """Largest edge length over rest length of each case, hanging and dropped, over 3 s; and the bars' ends.
 
     Hanging: the vertices within 10% of the x extent of the -x end are
-    pinned; edges from a pinned vertex are left out (the pins, not the
-    layout, stretch them: 1.42x on the plate as one group). Dropped: its
-    lowest vertex 0.3 m above the ground.
+    pinned (clamped). Dropped: its lowest vertex 0.3 m above the ground.
+    Every mesh edge counts.
     """
     b = ModelBuilder()
     b.set_ground(0.0, 0.2, 0.5)
@@ -286,13 +278,12 @@ def worst_stretch(cases, model_name, overlap=0.5):
         x = v[:, 0]
         pinned = x <= x.min() + 0.1 * np.ptp(x) if mode == "hang" else np.zeros(len(v), bool)
         b.add_object(
-            v, m.faces, Material(model=model_name, stiffness=5e4, beta=0.5, damping=2.0),
+            v, m.faces, Material(model=model_name, stiffness=STIFFNESS, beta=0.5, damping=2.0),
             position=(4.0 * len(objects), 0.0, 10.0 if mode == "hang" else 0.3 - v[:, 2].min()),
             pinned=np.flatnonzero(pinned) if mode == "hang" else None,
             clusters=Clusters(count=count, overlap=overlap),
         )  # fmt: skip
         e = _edges(m)
-        e = e[~(pinned[e[:, 0]] | pinned[e[:, 1]])]
         objects.append((mode, name, count, e, np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)))
     model = b.finalize("cpu", "float32")
     state, solver, contacts = model.state(), Solver(model, H), model.contacts()
@@ -314,12 +305,8 @@ def worst_stretch(cases, model_name, overlap=0.5):
     return [(mode, name, count, s) for (mode, name, count, *_), s in zip(objects, worst, strict=True)], ends
 
 
-def _assert_held_together(results, limit=None):
-    over = [
-        (mode, name, count, round(s, 3))
-        for mode, name, count, s in results
-        if s > (limit or SOFT_LIMIT.get((name, count), STRETCH_LIMIT))
-    ]
+def _assert_held_together(results):
+    over = [(mode, name, count, round(s, 3)) for mode, name, count, s in results if s > STRETCH_LIMIT]
     assert not over, over
 
 
@@ -327,10 +314,9 @@ def _assert_held_together(results, limit=None):
 def test_hanging_and_dropped_layouts_hold_together(model_name):
     results, ends = worst_stretch(DEFAULT_CASES, model_name)
     _assert_held_together(results)
-    # The bar of 5 vertex planes with 8 cells fell apart (its free end 12 m
-    # down after 3 s, an edge 16x its rest length); now it hangs like the
-    # 2-cell one: measured 0.67 m linear, 0.91 m quadratic (2 cells: 0.77 m, 1.05 m).
-    assert ends[(8, 1, 1)] < 1.5 * ends[(2, 1, 1)], ends
+    # The 3 m bar of 5 vertex planes in 8 cells fell apart (its free end
+    # 9.7 m down after 3 s); held together and clamped it sags by millimetres.
+    assert ends[(8, 1, 1)] < 0.05 * 3.0, ends
 
 
 @pytest.mark.slow
@@ -338,4 +324,4 @@ def test_hanging_and_dropped_layouts_hold_together(model_name):
 @pytest.mark.parametrize("model_name", ["linear", "quadratic"])
 def test_more_hanging_and_dropped_layouts_hold_together(model_name, overlap):
     results, _ = worst_stretch(SLOW_CASES + DEFAULT_CASES[:7], model_name, overlap)
-    _assert_held_together(results, SLOW_LIMIT)
+    _assert_held_together(results)
