@@ -1,45 +1,17 @@
 """The volume-preserving fit of the linear model, as a Warp function.
 
-Müller et al. 2005 (§4.2) keep the volume of the linear goal map
-A = A_pq A_qq⁻¹ by dividing it by cbrt(det A). That map is not the minimiser
-of the residual the fit stands for, so the goal forces it gives are not the
-gradient of any energy: crushing, inverting or strongly stretching impacts
-feed energy into the linear modes (tools/extremes.py measured an undamped
-beta = 1 sphere gaining 207x its energy scale, a quadratic one exploding).
+The goal map is the volume-preserving map nearest the least-squares one in
+the rest shape's metric, A* = argmin over det A = 1 of
+tr((A - A₀) A_qq (A - A₀)ᵀ), A₀ = A_pq A_qq⁻¹. Unlike the paper's
+A₀ / cbrt(det A₀) it minimises the fit residual over {det A = 1}, so its goal
+forces are the gradient of an energy and add none (``docs/algorithm.md``,
+"The nearest volume-preserving fit", has the derivation).
 
-Here the goal map is instead the volume-preserving map closest to the
-least-squares one, in the metric of the rest shape:
-
-    A* = argmin over det A = 1 of  Σ m |A q - A₀ q|² = tr((A - A₀) A_qq (A - A₀)ᵀ),
-
-with A₀ = A_pq A_qq⁻¹. Since A₀ minimises Σ m |A q - (x - c)|² and the
-residual splits as that minimum plus the term above, A* is also the
-minimiser of the fit residual over {det A = 1}: the goal forces are the
-gradient of an energy (the envelope theorem), and because every rotation is
-in the set, the goal is never farther from the positions than the rigid
-goal. No determinant threshold and no stretch limit are needed.
-
-Solution: with any factor F, F Fᵀ = A_qq, and B = A F the problem is the
-Frobenius-nearest B to B₀ = A₀ F with det B = det F. From the SVD
-B₀ = U diag(s) Vᵀ (Warp's svd3 returns det U = det V = +1, so an inverted
-fit has a negative s), B = U diag(s') Vᵀ with s'ᵢ (s'ᵢ - sᵢ) = μ for one
-Lagrange multiplier μ, each s'ᵢ a root (sᵢ ± sqrt(sᵢ² + 4μ)) / 2 (the same
-condition as B - B₀ = μ B⁻ᵀ, which near a rotation converges as a fixed-point
-iteration without any SVD: the fast path tried first). The
-minimiser takes the + root for the two larger sᵢ and either root for the
-smallest, s₃: a fit stretched so much that even μ = -s₃²/4 leaves
-det > 1 is brought to volume by squashing its thinnest direction (the −
-root), which is much closer than shrinking it uniformly. Both branches are
-one curve in τ = s'₃ > 0: μ = τ (τ - s₃), and τ is the root of
-log τ + log s'₁(μ) + log s'₂(μ) = log det F, found by a safeguarded Newton
-iteration (bisection where a Newton step leaves the bracket) from the
-uniform-scale guess.
-
-The builder stores G = F⁻¹ = A_qq^(-1/2) per group (zero for planar, collinear
-or point rest shapes, which have no volume to keep: the rotation is used
-there). Then B₀ = A_pq Gᵀ and A = B G. A plastic rest shape S_p q has
-A_qq = S_p A_qq₀ S_pᵀ, so G_p = G S_p⁻¹. Everything is scaled so that the
-target determinant is 1: scale invariant for objects of any size and mass.
+With G = A_qq^(-1/2) per group (zero where the rest shape has no volume: the
+rotation is used there), B₀ = A_pq Gᵀ = U diag(s) Vᵀ and A = U diag(s') Vᵀ G,
+where s'ᵢ (s'ᵢ - sᵢ) = μ; τ = s'₃ is found by a safeguarded Newton iteration,
+after a fixed-point fast path near a rotation. A plastic rest shape uses
+G_p = G S_p⁻¹. Scaled so the target determinant is 1 at any size and mass.
 """
 
 import functools

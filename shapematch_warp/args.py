@@ -7,7 +7,9 @@ with exit status 2, never a traceback or a silent fallback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import signal
 
 
 def int_at_least(minimum: int):
@@ -81,3 +83,86 @@ def device(text: str):
         return resolve_device(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+_SIZE_UNITS = {"": 1, "K": 10**3, "M": 10**6, "G": 10**9, "T": 10**12}
+
+
+def byte_size(text: str) -> int:
+    """An argparse ``type`` for a memory size [B]: a number of bytes, or with a unit.
+
+    ``K``, ``M``, ``G``, ``T`` (also ``KB`` .. ``TB``) are powers of 1000, as
+    the sizes ``shapematch run`` prints; ``KiB`` .. ``TiB`` powers of 1024.
+    Case does not matter: ``8G``, ``8gb``, ``512MiB``, ``0.5T``.
+    """
+    s = text.strip().upper()
+    binary = s.endswith("IB")
+    s = s[:-2] if binary else s.removesuffix("B")
+    unit = s[-1] if s and s[-1] in "KMGT" else ""
+    try:
+        value = float(s[: len(s) - len(unit)]) if unit or not binary else math.nan
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a size like 8G, 512M or a number of bytes, got {text!r}")
+    scale = 1024 ** ("KMGT".index(unit) + 1) if binary else _SIZE_UNITS[unit]
+    return int(value * scale)
+
+
+# Printed by Warp's native library when it initialises on a machine without
+# the NVIDIA driver, even where the CPU device is all that is wanted.
+_NO_DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"
+
+
+def init_warp(verbose: bool = False) -> None:
+    """Initialises Warp: quietly, or with all of Warp's own messages where ``verbose``.
+
+    Quiet means Warp's greeting and module-load lines are off and its
+    native CUDA-driver warning (a machine without a GPU) is dropped; any
+    other native message still reaches stderr. A later request for a CUDA
+    device gets :func:`resolve_device`'s error instead.
+    """
+    import os
+    import sys
+    import tempfile
+
+    import warp as wp
+
+    if verbose:
+        wp.config.log_level = wp.LOG_INFO
+        wp.init()
+        return
+    wp.config.log_level = wp.LOG_WARNING
+    # The warning comes from C, straight to file descriptor 2: catch it there.
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        text = caught.read().decode(errors="replace")
+    rest = "".join(line for line in text.splitlines(keepends=True) if _NO_DRIVER_WARNING not in line)
+    if rest:
+        sys.stderr.write(rest)
+        sys.stderr.flush()
+
+
+@contextlib.contextmanager
+def handling_sigterm(handler):
+    """Runs the block with ``handler`` for SIGTERM, restoring the previous one after.
+
+    Off the main thread, where Python cannot install handlers, signals are left alone.
+    """
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:
+        previous = None
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)

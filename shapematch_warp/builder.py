@@ -27,6 +27,7 @@ from .kernels.static_contact import (
 from .kernels.types import FIT_NAMES, MODEL_NAMES, MODEL_QUADRATIC, PIN_NAMES, types_for
 from .model import Collider, Collisions, Ground, Model, Sleep
 from .rest_shape import RestShape, rest_shape
+from .topology import SourceTopology
 
 PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
 # Most signed distance grid nodes along a rest mesh's longest axis (Collisions.resolution).
@@ -236,6 +237,8 @@ class _Object:
     angular_velocity: np.ndarray
     pinned: np.ndarray | None
     plasticity: Plasticity | None
+    source: SourceTopology | None = None
+    color: tuple[float, float, float] | None = None
 
 
 class ModelBuilder:
@@ -449,6 +452,8 @@ class ModelBuilder:
         clusters: Clusters | None = None,
         plasticity: Plasticity | None = None,
         name: str | None = None,
+        source: SourceTopology | None = None,
+        color: Sequence[float] | None = None,
     ) -> int:
         """Adds one object and returns its index.
 
@@ -474,6 +479,10 @@ class ModelBuilder:
             clusters: overlapping match regions (default: the whole object is one group).
             plasticity: plastic flow of each group (default: elastic).
             name: object name (for USD); default ``object_<index>``.
+            source: how the output maps back to the source mesh's points and
+                faces (``TriMesh.source``); None: write these vertices and triangles.
+            color: display colour, linear RGB in [0, 1]; None: the source's
+                ``displayColor`` or the writer's palette.
 
         Vertex masses default to area lumping,
         m_i = M · (Σ_{t ∋ i} area_t / 3) / total area.
@@ -537,9 +546,18 @@ class ModelBuilder:
             if not (math.isfinite(m) and m > 0):
                 raise ValueError(f"object {name!r}: mass must be > 0 [kg], got {m}")
 
+        if source is not None and len(source.point_vertex) and source.point_vertex.max() >= len(v):
+            raise ValueError(f"object {name!r}: source points follow vertices outside 0..{len(v) - 1}")
+        rgb = None
+        if color is not None:
+            rgb = tuple(float(c) for c in np.asarray(color, dtype=np.float64).ravel())
+            if len(rgb) != 3 or not all(0.0 <= c <= 1.0 for c in rgb):
+                raise ValueError(f"object {name!r}: color must be 3 numbers in [0, 1], got {color!r}")
         self._objects.append(
             _Object(
                 name=name,
+                source=source,
+                color=rgb,
                 shape_key=key,
                 geometry_key=(*geometry, weights_key),
                 faces=f,
@@ -788,6 +806,8 @@ class ModelBuilder:
             initial_rotations=rot_groups,
             object_names=[o.name for o in objs],
             object_faces=[o.faces for o in objs],
+            object_sources=[o.source for o in objs],
+            object_colors=[o.color for o in objs],
             host_object_vertex_start=start,
             host_object_model=model_ids,
             host_object_group_start=group_start,

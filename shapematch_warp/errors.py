@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["OutputError", "SceneError", "ShapematchError", "SimulationError"]
+__all__ = ["OutputError", "SceneError", "ShapematchError", "SimulationError", "SweepError"]
 
 
 def _one_line(text: str) -> str:
@@ -55,6 +55,13 @@ class OutputError(ShapematchError):
 
 class SimulationError(ShapematchError):
     """A run on valid input failed, e.g. positions became NaN or infinite."""
+
+    def __init__(self, message: str):
+        super().__init__(_one_line(message))
+
+
+class SweepError(ShapematchError):
+    """A sweep file, one of its variants or its output folder is invalid: ``"FILE: KEY: message"``."""
 
     def __init__(self, message: str):
         super().__init__(_one_line(message))

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from .topology import Primvar, SourceTopology, UsdPrimRef
+
 __all__ = [
     "PRIMITIVES",
     "MeshError",
@@ -31,6 +33,7 @@ __all__ = [
     "TriMesh",
     "load_mesh",
     "make_primitive",
+    "weld_polygons",
 ]
 
 
@@ -49,10 +52,14 @@ class TriMesh:
         vertices: (n, 3) float64 vertex positions [m], C-contiguous, read-only.
         faces: (F, 3) int32 vertex indices per triangle, C-contiguous,
             read-only. Counter-clockwise seen from outside for the primitives.
+        source: the mesh as its file has it (points split at seams,
+            polygons, primvars) in terms of these vertices, or None where the
+            vertices and triangles are the source (primitives).
     """
 
     vertices: np.ndarray
     faces: np.ndarray
+    source: SourceTopology | None = None
 
     def __post_init__(self) -> None:
         vertices = np.array(self.vertices, dtype=np.float64, order="C", copy=True)
@@ -71,6 +78,10 @@ class TriMesh:
                 f"TriMesh faces reference vertex indices outside [0, {len(vertices)}): "
                 f"min {faces.min()}, max {faces.max()}"
             )
+        if self.source is not None:
+            pv = self.source.point_vertex
+            if len(pv) and (pv.min() < 0 or pv.max() >= len(vertices)):
+                raise MeshError(f"TriMesh source points follow vertices outside [0, {len(vertices)})")
         vertices.flags.writeable = False
         faces.flags.writeable = False
         # The dataclass is frozen; this is the one place the fields are set.
@@ -447,11 +458,306 @@ _BUILDERS: dict[str, Callable[..., TriMesh]] = {
 
 
 # ---------------------------------------------------------------------------
+# Welding polygon meshes
+
+
+def _corner_reversal(counts: np.ndarray) -> np.ndarray:
+    """Corner permutation that reverses every face's winding, keeping its first corner."""
+    starts = np.cumsum(counts) - counts
+    face = np.repeat(np.arange(len(counts)), counts)
+    k = np.arange(int(counts.sum())) - starts[face]
+    return starts[face] + np.where(k == 0, 0, counts[face] - k)
+
+
+def _fan(counts: np.ndarray) -> np.ndarray:
+    """Corner indices (T, 3) of the fan triangulation (0, j, j + 1) of every face."""
+    starts = np.cumsum(counts) - counts
+    n_tri = counts - 2
+    face = np.repeat(np.arange(len(counts)), n_tri)
+    j = np.arange(int(n_tri.sum())) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri) + 1
+    s = starts[face]
+    return np.stack([s, s + j, s + j + 1], axis=1)
+
+
+def _nearest(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Index of the nearest of ``targets`` for each point (0 for a non-finite point)."""
+    out = np.zeros(len(points), dtype=np.int64)
+    finite = np.flatnonzero(np.isfinite(points).all(axis=1))
+    chunk = max(1, 4_000_000 // max(1, len(targets)))
+    for s in range(0, len(finite), chunk):
+        idx = finite[s : s + chunk]
+        d = ((points[idx, None, :] - targets[None, :, :]) ** 2).sum(axis=2)
+        out[idx] = d.argmin(axis=1)
+    return out
+
+
+def weld_polygons(
+    points,
+    face_vertex_counts,
+    face_vertex_indices,
+    *,
+    primvars: tuple[Primvar, ...] = (),
+    usd: UsdPrimRef | None = None,
+    reverse_winding: bool = False,
+    hole_faces=None,
+) -> TriMesh:
+    """The simulated mesh of a polygon mesh, and its source topology.
+
+    Points at exactly the same position (UV or normal seams) become one
+    simulated vertex; polygons are fan-triangulated (corners 0, j, j + 1) for
+    the simulation; triangles that welding made degenerate are dropped.
+    Simulated vertices follow the order of the first point at each position.
+    Points that no face uses are not simulated; in the source they follow the
+    nearest simulated vertex, so the source keeps every point.
+
+    Args:
+        points: source points [m], (P, 3) in the simulation's frame.
+        face_vertex_counts: corners per face, each >= 3, [F].
+        face_vertex_indices: source point per corner, [sum of counts].
+        primvars: the source's primvars (faceVarying ones are per corner in
+            the input order).
+        usd: the source prim of a mesh read from USD; such a mesh always has a source.
+        reverse_winding: the faces are wound clockwise seen from outside
+            (USD ``leftHanded``, or a mirroring transform): every face's
+            corners are reversed (first corner kept), faceVarying primvars
+            with them, in the source as well as the simulation.
+        hole_faces: indices of faces that are holes: kept in the source, not simulated.
+
+    Returns:
+        The mesh; its ``source`` is None when the simulated mesh is the source
+        itself (no welding, no unused points, triangles only, no primvars,
+        not from USD). The source's faces are counter-clockwise seen from
+        outside in the simulation's frame.
+
+    Raises:
+        MeshError: a face with fewer than 3 corners, counts and indices that
+            disagree, an index outside the points, no face to simulate, or a
+            used point with non-finite coordinates. The message has no file
+            name; callers add it.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    counts = np.asarray(face_vertex_counts, dtype=np.int64).ravel()
+    indices = np.asarray(face_vertex_indices, dtype=np.int64).ravel()
+    n_points = len(pts)
+    if counts.size and counts.min() < 3:
+        bad = int(np.flatnonzero(counts < 3)[0])
+        raise MeshError(f"has a face with {int(counts[bad])} corners (face {bad}); faces need >= 3")
+    if int(counts.sum()) != len(indices):
+        raise MeshError(
+            f"face corner counts add up to {int(counts.sum())} but there are {len(indices)} indices"
+        )
+    if indices.size and (indices.min() < 0 or indices.max() >= n_points):
+        raise MeshError(
+            f"has faces referencing missing vertices (index {int(indices.max())}, {n_points} vertices)"
+        )
+    if reverse_winding and counts.size:
+        perm = _corner_reversal(counts)
+        indices = indices[perm]
+        primvars = tuple(_permute_corners(p, perm) for p in primvars)
+
+    simulated = np.ones(len(counts), dtype=bool)
+    if hole_faces is not None and len(hole_faces):
+        holes = np.asarray(hole_faces, dtype=np.int64)
+        simulated[holes[(holes >= 0) & (holes < len(counts))]] = False
+    corners = _fan(counts)
+    if not simulated.all():
+        corners = corners[np.repeat(simulated, counts - 2)]
+    tri_points = indices[corners] if len(corners) else np.zeros((0, 3), dtype=np.int64)
+
+    used = np.unique(tri_points)
+    used_pos = pts[used] + 0.0  # + 0.0 makes -0.0 into 0.0
+    if not np.isfinite(used_pos).all():
+        bad = int((~np.isfinite(used_pos)).any(axis=1).sum())
+        noun = "vertex" if bad == 1 else "vertices"
+        raise MeshError(f"has {bad} {noun} with non-finite coordinates")
+    point_vertex = np.full(n_points, -1, dtype=np.int64)
+    if len(used):
+        _, first, inverse = np.unique(used_pos, axis=0, return_index=True, return_inverse=True)
+        # np.unique sorts; renumber by first occurrence to keep the file's order.
+        order = np.argsort(first)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        vertices = used_pos[first[order]]
+        point_vertex[used] = rank[inverse.reshape(-1)]
+    else:
+        vertices = np.zeros((0, 3))
+    tri = point_vertex[tri_points]
+    tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 2] != tri[:, 0])]
+    if len(tri) == 0:
+        raise MeshError("has no faces to simulate" if len(counts) else "has no faces")
+    alive = np.zeros(len(vertices), dtype=bool)
+    alive[tri.ravel()] = True
+    if not alive.all():  # every triangle of some vertex was degenerate
+        remap = np.cumsum(alive) - 1
+        vertices, tri = vertices[alive], remap[tri]
+        point_vertex = np.where(point_vertex >= 0, np.where(alive[point_vertex], remap[point_vertex], -1), -1)
+    orphans = np.flatnonzero(point_vertex < 0)
+    if len(orphans):
+        point_vertex[orphans] = _nearest(pts[orphans], vertices)
+
+    identity = (
+        usd is None
+        and not primvars
+        and bool(np.all(counts == 3))
+        and len(vertices) == n_points
+        and np.array_equal(point_vertex, np.arange(n_points))
+        and np.array_equal(tri, indices.reshape(-1, 3))
+    )
+    source = None
+    if not identity:
+        source = SourceTopology(
+            face_vertex_counts=_frozen(counts, np.int32),
+            face_vertex_indices=_frozen(indices, np.int32),
+            point_vertex=_frozen(point_vertex, np.int32),
+            primvars=tuple(primvars),
+            usd=usd,
+        )
+    return TriMesh(vertices, tri, source)
+
+
+def _frozen(a, dtype) -> np.ndarray:
+    out = np.array(a, dtype=dtype, order="C", copy=True)
+    out.flags.writeable = False
+    return out
+
+
+def _permute_corners(p: Primvar, perm: np.ndarray) -> Primvar:
+    if p.interpolation != "faceVarying":
+        return p
+    if p.indices is not None:
+        return Primvar(p.name, p.type_name, p.values, p.interpolation, _frozen(p.indices[perm], np.int32))
+    values = np.asarray(p.values)
+    return Primvar(p.name, p.type_name, _frozen(values[perm], values.dtype), p.interpolation)
+
+
+# ---------------------------------------------------------------------------
+# OBJ
+
+# Statements of the OBJ format that say nothing about a polygon mesh's
+# geometry (groups, materials, smoothing, free-form surfaces, display).
+_OBJ_IGNORED = frozenset(
+    "o g s mg usemtl mtllib usemap maplib l p vp cstype deg bmat step curv curv2 surf parm trim "
+    "hole scrv sp end con bevel c_interp d_interp lod shadow_obj trace_obj ctech stech".split()
+)
+
+
+def _obj_index(token: str, count: int, what: str, where: str) -> int:
+    try:
+        i = int(token)
+    except ValueError:
+        raise MeshError(f"{where}: {what} index {token!r} is not an integer") from None
+    if i == 0:
+        raise MeshError(f"{where}: {what} index 0 (OBJ indices start at 1; negative ones count back)")
+    if i < 0:
+        if -i > count:
+            raise MeshError(f"{where}: {what} index {i} reaches before the first of {count}")
+        return count + i
+    return i - 1
+
+
+def _read_obj(path: Path) -> TriMesh:
+    """An OBJ file's polygon mesh, welded (see :func:`load_mesh`)."""
+    try:
+        text = path.read_bytes().decode("utf-8", errors="replace")
+    except OSError as exc:
+        raise MeshError(f"cannot read mesh file {path}: {_one_line(exc)}") from exc
+    v: list[list[float]] = []
+    vt: list[list[float]] = []
+    vn: list[list[float]] = []
+    counts: list[int] = []
+    corner_v: list[int] = []
+    corner_vt: list[int] = []
+    corner_vn: list[int] = []
+    colours = True
+    lines = text.split("\n")
+    n = 0
+    while n < len(lines):
+        start = n + 1
+        line = lines[n].rstrip("\r")
+        n += 1
+        while line.endswith("\\") and n < len(lines):  # a continued line
+            line = line[:-1] + " " + lines[n].rstrip("\r")
+            n += 1
+        line = line.split("#", 1)[0]
+        tokens = line.split()
+        if not tokens:
+            continue
+        key, args = tokens[0], tokens[1:]
+        where = f"{path}, line {start}"
+        if key in ("v", "vt", "vn"):
+            need = {"v": 3, "vt": 1, "vn": 3}[key]
+            try:
+                numbers = [float(x) for x in args]
+            except ValueError:
+                raise MeshError(f"{where}: {key} needs numbers, got {line.strip()!r}") from None
+            if len(numbers) < need:
+                raise MeshError(f"{where}: {key} needs at least {need} numbers, got {len(numbers)}")
+            if key == "v":
+                colours = colours and len(numbers) == 6
+                v.append(numbers[:6] if len(numbers) == 6 else numbers[:3])
+            elif key == "vt":
+                vt.append([*numbers, 0.0][:2])
+            else:
+                vn.append(numbers[:3])
+        elif key == "f":
+            if len(args) < 3:
+                raise MeshError(f"{where}: a face needs at least 3 corners, got {len(args)}")
+            for corner in args:
+                parts = corner.split("/")
+                if len(parts) > 3 or not parts[0]:
+                    raise MeshError(f"{where}: bad face corner {corner!r} (v, v/vt, v//vn or v/vt/vn)")
+                corner_v.append(_obj_index(parts[0], len(v), "vertex", where))
+                has_vt = len(parts) > 1 and parts[1] != ""
+                has_vn = len(parts) > 2 and parts[2] != ""
+                corner_vt.append(_obj_index(parts[1], len(vt), "texture coordinate", where) if has_vt else -1)
+                corner_vn.append(_obj_index(parts[2], len(vn), "normal", where) if has_vn else -1)
+            counts.append(len(args))
+        elif key not in _OBJ_IGNORED:
+            shown = key if len(key) <= 20 else key[:17] + "..."
+            raise MeshError(f"{where}: unknown OBJ statement {shown!r}")
+
+    if not counts:
+        raise MeshError(f"mesh file has no triangle faces (found {len(v)} vertices and 0 faces): {path}")
+    cv = np.asarray(corner_v, dtype=np.int64)
+    if cv.max() >= len(v):
+        raise MeshError(
+            f"mesh file has faces referencing missing vertices ({int(cv.max()) + 1} of {len(v)}): {path}"
+        )
+    points = np.asarray([p[:3] for p in v], dtype=np.float64)
+    primvars = []
+    for name, type_name, values, idx in (
+        ("st", "texCoord2f[]", vt, corner_vt),
+        ("normals", "normal3f[]", vn, corner_vn),
+    ):
+        ix = np.asarray(idx, dtype=np.int64)
+        if values and ix.min() >= 0:  # every corner has one; else leave it out
+            if ix.max() >= len(values):
+                raise MeshError(
+                    f"mesh file has faces referencing missing {name} "
+                    f"({int(ix.max()) + 1} of {len(values)}): {path}"
+                )
+            primvars.append(
+                Primvar(name, type_name, _frozen(values, np.float32), "faceVarying", _frozen(ix, np.int32))
+            )
+    if colours and v:
+        primvars.append(
+            Primvar("displayColor", "color3f[]", _frozen([p[3:] for p in v], np.float32), "vertex")
+        )
+    try:
+        return weld_polygons(points, counts, cv, primvars=tuple(primvars))
+    except MeshError as exc:
+        raise MeshError(f"mesh file {exc}: {path}") from None
+
+
+# ---------------------------------------------------------------------------
 # Loading
 
 # Formats that store a triangle soup with no vertex indexing, where "the file's
 # vertices" are just triangle corners repeated once per incident face.
 _SOUP_FORMATS = {".stl"}
+
+# Read by shapematch_warp.usd_source, not here.
+USD_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 
 
 def _one_line(exc: BaseException) -> str:
@@ -469,33 +775,55 @@ def _describe(geometry: Any) -> str:
 
 
 def load_mesh(path: str | os.PathLike[str]) -> TriMesh:
-    """Load a triangle mesh from any file format trimesh reads.
+    """Load a mesh file: the simulated (welded, triangulated) mesh and its source topology.
 
-    Coordinates are taken as metres, unscaled. Multi-geometry scenes (e.g.
-    glTF) are flattened with their node transforms applied and concatenated
-    into one mesh. Polygons are triangulated by trimesh. Vertices are kept as
-    the file gives them (not merged, since a file's split vertices may be
-    intentional), except that unreferenced vertices are dropped and, for STL,
-    which stores every triangle's corners separately, bit-identical positions
-    are merged so the surface stays connected.
+    Coordinates are taken as metres, unscaled. Points at exactly the same
+    position (split at UV or normal seams) are simulated once; polygons are
+    fan-triangulated for the simulation only; unreferenced points are not
+    simulated. The mesh's ``source`` keeps the file's own points, faces and
+    primvars (see :func:`weld_polygons`), so the output matches the file point
+    for point; it is None where the file's points and triangles are simulated
+    as they are.
+
+    - OBJ is read by this module: ``v`` (with ``x y z r g b`` colours, when
+      every ``v`` has them, as a vertex ``displayColor``), ``vt`` and ``vn``
+      (as indexed faceVarying primvars ``st``, ``texCoord2f[]``, and
+      ``normals``, ``normal3f[]``, when every face corner has one), and ``f``
+      with ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn`` corners (negative indices
+      count back), polygons of any size. Groups, materials, smoothing, lines
+      and points are ignored.
+    - STL, a triangle soup, has its bit-identical corners merged; no source.
+    - Every other format goes through trimesh: multi-geometry scenes (glTF)
+      are flattened with their node transforms applied and concatenated;
+      the source is trimesh's vertices and triangles, with ``visual.uv`` as
+      a vertex primvar ``st`` when every part has one.
+    - USD files are refused: they are read by
+      :func:`shapematch_warp.usd_source.read_usd_meshes` (in scene files
+      ``mesh = { usd = ..., prim = ... }``).
 
     Args:
         path: Mesh file path.
 
     Returns:
-        The mesh; vertex order follows the file with unreferenced ones removed.
+        The mesh; simulated vertices follow the file's order of first use.
 
     Raises:
-        MeshError: The file does not exist, cannot be read or parsed, holds no
-            geometry or no faces (e.g. a point cloud), has faces that reference
-            missing vertices, or has non-finite vertex coordinates. The message
-            contains the path.
+        MeshError: The file does not exist, cannot be read or parsed (OBJ:
+            with its line number), holds no geometry or no faces (e.g. a point
+            cloud), has faces that reference missing vertices, or has
+            non-finite coordinates on a used vertex. The message is one line
+            and contains the path.
     """
     path = Path(os.fspath(path))
     if not path.exists():
         raise MeshError(f"mesh file not found: {path}")
     if not path.is_file():
         raise MeshError(f"mesh path is not a file: {path}")
+    suffix = path.suffix.lower()
+    if suffix in USD_SUFFIXES:
+        raise MeshError(f"USD files are read by prim, with mesh = {{ usd = ..., prim = ... }}: {path}")
+    if suffix == ".obj":
+        return _read_obj(path)
 
     import trimesh
 
@@ -520,37 +848,27 @@ def load_mesh(path: str | os.PathLike[str]) -> TriMesh:
         found = ", ".join(sorted({_describe(g) for g in geometries}))
         raise MeshError(f"mesh file has no triangle faces (found {found}): {path}")
 
-    vertex_parts, face_parts, offset = [], [], 0
+    vertex_parts, face_parts, uv_parts, offset = [], [], [], 0
     for m in meshes:
         v = np.asarray(m.vertices, dtype=np.float64)
         f = np.asarray(m.faces, dtype=np.int64)
         if f.min() < 0 or f.max() >= len(v):
             raise MeshError(f"mesh file has faces referencing missing vertices: {path}")
+        uv = getattr(m.visual, "uv", None)
+        uv_parts.append(None if uv is None or len(uv) != len(v) else np.asarray(uv, dtype=np.float64)[:, :2])
         vertex_parts.append(v)
         face_parts.append(f + offset)
         offset += len(v)
     vertices = np.concatenate(vertex_parts)
     faces = np.concatenate(face_parts)
-
-    if path.suffix.lower() in _SOUP_FORMATS:
+    primvars: tuple[Primvar, ...] = ()
+    if all(uv is not None for uv in uv_parts):
+        primvars = (Primvar("st", "texCoord2f[]", _frozen(np.concatenate(uv_parts), np.float32), "vertex"),)
+    try:
+        mesh = weld_polygons(vertices, np.full(len(faces), 3), faces, primvars=primvars)
+    except MeshError as exc:
+        raise MeshError(f"mesh file {exc}: {path}") from None
+    if suffix in _SOUP_FORMATS:
         # Exact merge only: a tolerance could fuse distinct nearby particles.
-        _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
-        # np.unique sorts; renumber by first occurrence to keep the file's order.
-        order = np.argsort(first)
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order))
-        vertices = vertices[first[order]]
-        faces = rank[inverse.reshape(-1)][faces]
-
-    # Drop unreferenced vertices, keeping the file's order for the rest.
-    used = np.zeros(len(vertices), dtype=bool)
-    used[faces.ravel()] = True
-    if not used.all():
-        remap = np.cumsum(used) - 1
-        vertices, faces = vertices[used], remap[faces]
-
-    if not np.isfinite(vertices).all():
-        bad = int((~np.isfinite(vertices)).any(axis=1).sum())
-        noun = "vertex" if bad == 1 else "vertices"
-        raise MeshError(f"mesh file has {bad} {noun} with non-finite coordinates: {path}")
-    return TriMesh(vertices, faces)
+        return TriMesh(mesh.vertices, mesh.faces)
+    return mesh

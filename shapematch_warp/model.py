@@ -161,7 +161,9 @@ class Model:
 
     Host data:
         object_names, object_faces (int32 [F, 3] per object, shared between
-        copies of one mesh), ground (or None), gravity [m/s²], precision,
+        copies of one mesh), object_sources (a ``topology.SourceTopology``
+        per object, or None: the output is the vertices and triangles),
+        object_colors (linear RGB per object, or None), ground (or None), gravity [m/s²], precision,
         sleep (a :class:`Sleep`, or None: objects never sleep).
     """
 
@@ -224,6 +226,8 @@ class Model:
     grid_distance: wp.array | None = None
     grid_face: wp.array | None = None
     sleep: Sleep | None = None
+    object_sources: list = field(default_factory=list)
+    object_colors: list = field(default_factory=list)
 
     @property
     def local_frames(self) -> bool:
@@ -349,6 +353,10 @@ class State:
         if self.local_frames:
             x += np.repeat(self.origin.numpy(), np.diff(self.vertex_start), axis=0)
         return x
+
+    def velocities(self) -> np.ndarray:
+        """World vertex velocities [m/s], float64, shape [V, 3] (waits for the device)."""
+        return self.v.numpy().astype(np.float64)
 
     def sleeping(self) -> np.ndarray:
         """Which objects are asleep, bool, shape [O] (all False without sleep; waits for the device)."""

@@ -26,15 +26,18 @@ import numpy as np
 
 from .errors import OutputError, SimulationError
 from .quality import apply_quality
-from .scene import Scene
+from .scene import OutputSettings, Scene
 from .scene_file import load_scene
 
-__all__ = ["RunSummary", "check_output_path", "default_output_path", "run_scene"]
+__all__ = ["Observer", "RunSummary", "check_output_path", "default_output_path", "run_scene"]
 
 USD_SUFFIXES = (".usd", ".usdc", ".usda")
 
 ProgressCallback = Callable[[int, int], None]
 """``progress(frame, frames)``: called after frame ``frame`` of 0..``frames`` is done."""
+
+Observer = Callable[[int, object, object], None]
+"""``observer(frame, state, model)``: called after frame ``frame`` (0 included) is simulated."""
 
 
 @dataclass(frozen=True)
@@ -134,12 +137,14 @@ def run_scene(
     progress: ProgressCallback | None = None,
     threads: int | None = None,
     quality: str | None = None,
+    output_settings: OutputSettings | None = None,
+    events: Callable[[str], None] | None = None,
+    observer: Observer | None = None,
 ) -> RunSummary:
     """Simulates a scene and streams it to a USD file.
 
-    Frame 0 is the initial state; each of the ``frames`` frames after it
-    advances the solver by the scene's ``substeps`` and is written to the
-    file as soon as it is made, so memory use does not grow with the run.
+    Frame 0 is the initial state; each frame after it advances the scene's
+    ``substeps`` and is written at once, so memory does not grow with the run.
 
     Args:
         scene: a :class:`Scene`, or the path of a scene file to load.
@@ -151,11 +156,16 @@ def run_scene(
         write: False to simulate without writing anything (benchmarks).
         progress: called as ``progress(frame, frames)`` after each frame.
         threads: CPU shards launched in parallel (default: the CPU count).
-        quality: ``"preview"``, ``"production"`` or ``"reference"``: replace the
-            scene's substeps, precision and polar settings (and the solver's
-            ``accumulate64``) with that preset of
-            :data:`~shapematch_warp.quality.QUALITY_PRESETS`; an explicit
-            ``precision`` still wins. None: the scene's own settings.
+        quality: a preset of :data:`~shapematch_warp.quality.QUALITY_PRESETS`
+            replacing substeps, precision, polar and ``accumulate64`` (an
+            explicit ``precision`` still wins); None: the scene's settings.
+        output_settings: how the USD is written (start frame, frame step, up
+            axis, velocities, normals, layer); default the scene's ``[output]``.
+        events: called with ``"building"`` before the model is built,
+            ``"compiling"`` before the solver loads (and if need be compiles)
+            its kernels, and ``"simulating"`` before frame 1.
+        observer: ``observer(frame, state, model)`` after every frame 0..``frames``
+            (whatever ``frame_step``), untimed; it must not change the state.
 
     Returns:
         What was done and how fast.
@@ -167,8 +177,6 @@ def run_scene(
         ValueError: invalid ``frames``, ``precision``, ``device`` or ``quality``.
     """
     import warp as wp
-
-    from .usd import UsdAnimationWriter
 
     start = time.perf_counter()
     if not isinstance(scene, Scene):
@@ -184,9 +192,17 @@ def run_scene(
     if write:
         out = check_output_path(output if output is not None else default_output_path(scene))
     dev = wp.get_device(device)
+    settings = output_settings if output_settings is not None else scene.output
 
+    def event(name: str) -> None:
+        if events is not None:
+            events(name)
+
+    event("building")
     model = scene.build(device=dev, precision=precision)
+    event("compiling")
     solver = scene.make_solver(model, threads=threads, **solver_kwargs)
+    event("simulating")
     build_seconds = time.perf_counter() - start
     simulate_seconds = 0.0
     try:
@@ -194,28 +210,22 @@ def run_scene(
         writer = None
         if write:
             try:
-                writer = UsdAnimationWriter(out, fps=sim.fps, start_frame=0, end_frame=frames, up_axis="Z")
+                writer = _make_writer(out, model, sim.fps, frames, settings)
             except (OSError, ValueError) as exc:
                 raise OutputError(f"{out}: {exc}") from exc
+        step = settings.frame_step
         try:
             if writer is not None:
-                x0 = model.initial_positions
-                starts = model.host_object_vertex_start
-                for k, (name, faces) in enumerate(zip(model.object_names, model.object_faces, strict=True)):
-                    writer.add_mesh(name, x0[starts[k] : starts[k + 1]], faces)
-                if model.ground is not None:
-                    writer.add_ground(model.ground.height, scene.ground_half_size())
-                for collider in model.collider_specs:
-                    writer.add_static_mesh(
-                        collider.name, *collider_display_mesh(collider, scene.ground_half_size())
-                    )
-                writer.write_frame(0, state.positions())
+                writer.add_model(model, ground_half_size=scene.ground_half_size())
+                writer.write_state(settings.start_frame, state)
+            if observer is not None:
+                observer(0, state, model)
             if progress is not None:
                 progress(0, frames)
             for frame in range(1, frames + 1):
                 t = time.perf_counter()
                 solver.advance(state, sim.substeps, contacts)
-                if writer is not None:
+                if writer is not None and frame % step == 0:
                     x = state.positions()  # waits for the device, so the timing is honest
                     simulate_seconds += time.perf_counter() - t
                     # A NaN would stop the writer with a less helpful message.
@@ -224,13 +234,16 @@ def run_scene(
                             f"frame {frame}: positions of object {_first_bad_object(model, x)!r} became "
                             "non-finite (the simulation diverged)"
                         )
-                    writer.write_frame(frame, x)
+                    v = state.velocities() if settings.velocities else None
+                    writer.write_frame(settings.start_frame + frame, x, v)
                 else:
                     wp.synchronize_device(dev)
                     simulate_seconds += time.perf_counter() - t
+                if observer is not None:
+                    observer(frame, state, model)
                 if progress is not None:
                     progress(frame, frames)
-            if writer is None:
+            if writer is None or frames % step:
                 x = state.positions()
                 if not np.isfinite(np.sum(x, dtype=np.float64)):
                     raise SimulationError(
@@ -265,22 +278,27 @@ def run_scene(
     )
 
 
-def collider_display_mesh(collider, half_size: float) -> tuple[np.ndarray, np.ndarray]:
-    """World vertices [m] and triangles showing a static collider in the USD file.
+def _make_writer(out: Path, model, fps: float, frames: int, settings: OutputSettings):
+    """The USD writer of a run: full or animation layer, in the output's (or the layout's) frame."""
+    from .usd import UsdAnimationWriter
 
-    A plane is drawn as a square of half edge ``half_size`` [m] about its point.
-    """
-    from .kernels.static_contact import COLLIDER_BOX, COLLIDER_PLANE, COLLIDER_SPHERE
-    from .meshes import make_primitive
-
-    if collider.kind == COLLIDER_PLANE:
-        u, w = collider.rotation[:, 0] * half_size, collider.rotation[:, 1] * half_size
-        p = collider.position
-        return np.array([p - u - w, p + u - w, p + u + w, p - u + w]), np.array([[0, 1, 2], [0, 2, 3]])
-    if collider.kind == COLLIDER_SPHERE:
-        m = make_primitive("icosphere", subdivisions=3, radius=float(collider.size[0]))
-        return m.vertices + collider.position, m.faces
-    if collider.kind == COLLIDER_BOX:
-        m = make_primitive("box", extents=[float(2 * e) for e in collider.size])
-        return m.vertices @ collider.rotation.T + collider.position, m.faces
-    return collider.vertices, collider.faces
+    up_axis, meters_per_unit = settings.up_axis, 1.0
+    if settings.layer == "over":
+        layouts = {s.usd for s in model.object_sources if s is not None and s.usd is not None}
+        frames_of = {(u.up_axis, u.meters_per_unit) for u in layouts}
+        if not frames_of:
+            raise ValueError('layer = "over" needs objects read from USD (mesh = { usd = ... })')
+        if len(frames_of) > 1:
+            raise ValueError('layer = "over": the layouts differ in up axis or unit')
+        ((up_axis, meters_per_unit),) = frames_of
+    return UsdAnimationWriter(
+        out,
+        fps=fps,
+        start_frame=settings.start_frame,
+        end_frame=settings.start_frame + frames,
+        up_axis=up_axis,
+        meters_per_unit=meters_per_unit,
+        velocities=settings.velocities,
+        normals=settings.normals,
+        layer=settings.layer,
+    )

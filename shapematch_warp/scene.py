@@ -25,6 +25,7 @@ __all__ = [
     "DEFAULT_STIFFNESS",
     "GroundSettings",
     "ObjectSpec",
+    "OutputSettings",
     "Scene",
     "SimulationSettings",
 ]
@@ -124,6 +125,7 @@ class ObjectSpec:
         pin: ``"clamp"`` or ``"point"``: how the pinned vertices weigh in the fits.
         clusters: overlapping match regions, or None (the whole object is one group).
         plasticity: plastic flow, or None (elastic).
+        color: display colour (linear RGB in [0, 1]), or None for the source's or the palette's.
     """
 
     name: str
@@ -141,6 +143,39 @@ class ObjectSpec:
     pin: str = "clamp"
     clusters: Clusters | None = None
     plasticity: Plasticity | None = None
+    color: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """The ``[output]`` table: how the USD animation is written.
+
+    Attributes:
+        start_frame: time code of frame 0 (1001 for shots).
+        frame_step: write every Nth simulated frame (>= 1); time codes stay frame numbers.
+        up_axis: ``"Z"`` or ``"Y"``: the whole result is rotated for Y up; metres either way.
+        velocities: write per-point ``velocities`` [m/s] for motion blur.
+        normals: write normals recomputed per frame (also where the source mesh had none).
+        layer: ``"full"`` (a stage of its own) or ``"over"`` (for objects read from USD, only
+            ``over`` opinions at their source prims, to sublayer over the layout).
+    """
+
+    start_frame: int = 0
+    frame_step: int = 1
+    up_axis: str = "Z"
+    velocities: bool = True
+    normals: bool = False
+    layer: str = "full"
+
+    def __post_init__(self):
+        if isinstance(self.start_frame, bool) or not isinstance(self.start_frame, int):
+            raise ValueError(f"start_frame must be an integer, got {self.start_frame!r}")
+        if isinstance(self.frame_step, bool) or not isinstance(self.frame_step, int) or self.frame_step < 1:
+            raise ValueError(f"frame_step must be an integer >= 1, got {self.frame_step!r}")
+        if self.up_axis not in ("Y", "Z"):
+            raise ValueError(f"up_axis must be 'Y' or 'Z', got {self.up_axis!r}")
+        if self.layer not in ("full", "over"):
+            raise ValueError(f"layer must be 'full' or 'over', got {self.layer!r}")
 
 
 @dataclass(eq=False)
@@ -156,6 +191,7 @@ class Scene:
         collisions: the ``[collisions]`` settings (objects collide), or None.
         sleep: the ``[sleep]`` settings (still objects sleep), or None.
         colliders: the static colliders, in file order.
+        output: the ``[output]`` settings.
     """
 
     file: str
@@ -166,6 +202,7 @@ class Scene:
     collisions: Collisions | None = None
     colliders: list[ColliderSpec] = field(default_factory=list)
     sleep: Sleep | None = None
+    output: OutputSettings = field(default_factory=OutputSettings)
 
     @property
     def vertex_count(self) -> int:
@@ -225,6 +262,8 @@ class Scene:
                     clusters=obj.clusters,
                     plasticity=obj.plasticity,
                     name=obj.name,
+                    source=obj.mesh.source,
+                    color=obj.color,
                 )
             except ValueError as exc:
                 raise SceneError(self.file, obj.key, str(exc)) from exc

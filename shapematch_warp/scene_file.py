@@ -1,90 +1,9 @@
 """Scene files: the TOML format of a :class:`~shapematch_warp.scene.Scene`, and its reader.
 
-A scene file has these parts; every key is optional unless marked, and an
-unknown key anywhere is an error (so a typo never silently falls back to a
-default)::
-
-    [simulation]
-    fps = 60                  # frames per second of the animation (> 0)
-    substeps = 8              # substeps per frame (>= 1): h = 1 / (fps * substeps) [s]
-    frames = 180              # frames written after frame 0, the initial state (>= 0)
-    gravity = [0, 0, -9.81]   # [m/s²]; the ground is the plane z = height, so Z is up
-    precision = "float32"     # or "float64"
-    polar = "svd64"           # polar decomposition: "svd", "svd64" or "iterative"
-    polar_iterations = 4      # iterations of "iterative" (>= 1)
-
-    [ground]                  # leave the table out for no ground
-    height = 0.0              # [m]
-    restitution = 0.4         # normal velocity kept after a bounce, in [0, 1]
-    friction = 0.5            # Coulomb coefficient, >= 0
-    half_size = 12.0          # half edge of the square drawn in USD [m]; display only
-                              # (default: covers the objects' start positions)
-
-    [collisions]              # leave the table out: objects pass through each other
-    thickness = 0.01          # contact distance [m], >= 0
-    restitution = 0.2         # normal velocity kept after a bounce, in [0, 1]
-    friction = 0.5            # Coulomb coefficient, >= 0
-    resolution = 32           # signed distance grid nodes along a mesh's longest axis, 4..256
-    iterations = 2            # projections per substep, 1..16 (kernels/project.py)
-    max_push_speed = 1.0      # a contact pass pushes a vertex out by at most this x h [m/s], > 0
-
-    [sleep]                   # leave the table out: objects never sleep
-    distance = 0.01           # an object none of whose vertices moves more than this [m], > 0,
-    time = 0.5                # within this long [s], > 0, sleeps until a neighbour moves
-
-    [[colliders]]             # static scenery, one table each; type is required
-    type = "box"              # "plane" (point, normal), "sphere" (center, radius),
-                              # "box" (center, extents, rotation) or "mesh" (mesh, position,
-                              # rotation, scale, search: the depth behind its faces [m])
-    name = "floor"            # USD prim name (default: type_index)
-    center = [0, 0, -0.1]     # [m]
-    extents = [6, 6, 0.2]     # full edge lengths [m], or one number
-    restitution = 0.4
-    friction = 0.5
-
-    [[objects]]               # one table per object (or grid of copies); at least one
-    name = "ball"             # USD prim name, made valid and unique (default: primitive or file stem)
-    mesh = { primitive = "icosphere", subdivisions = 3, radius = 0.5 }   # required
-    # mesh = { path = "meshes/bunny.obj" }   # any format trimesh reads, relative to this file
-    position = [0, 0, 2]      # where the mesh origin goes [m]
-    rotation = [0, 0, 0]      # Euler angles [deg]: about X, then Y, then Z (fixed axes), R = Rz Ry Rx
-    scale = 1.0               # or [sx, sy, sz] (> 0), applied to the mesh first
-    velocity = [0, 0, 0]      # initial velocity [m/s]
-    angular_velocity = [0, 0, 0]   # initial spin about the centre of mass [rad/s]
-    mass = 1.0                # [kg] (default 1 kg); or density [kg/m³] for a closed mesh, not both
-    model = "linear"          # "rigid", "linear" or "quadratic"
-    stiffness = 1.0e4         # k [1/s²]: alpha = min(1, k h²) per substep; or alpha (0, 1], not both
-    beta = 0.5                # blend of the linear/quadratic fit with the rotation, in [0, 1]
-    damping = 0.0             # c [1/s]: velocity kept per substep exp(-c h)
-    fit = "conservative"      # or "mueller2005": the paper's A / cbrt(det A) and uncentred
-    #                           quadratic terms (docs/algorithm.md)
-    pinned = { indices = [0, 1] }   # vertices that never move; or
-    # pinned = { box = [[x0, y0, z0], [x1, y1, z1]] }  # all vertices in the box, in the mesh's
-    #                           own frame after scale, before rotation and translation
-    pin = "clamp"             # the fit follows the pinned vertices (a pinned face clamps);
-    #                           "point": they weigh their mass (a pinned region is a hinge)
-    copies = { count = [10, 10, 1], spacing = 1.2 }    # a grid of copies, see below
-    clusters = { count = [4, 1, 1] }   # overlapping match regions (Müller 2005 §4.4); or
-    # clusters = { cell = 0.25 }       # cubes of this edge [m]; optional overlap (default 0.5
-    #                           cell widths grown on every side, in [0, 1]); the groups always
-    #                           form one whole, neighbours sharing >= 3 non-collinear vertices
-    plasticity = { yield = 0.05, creep = 10.0, max = 0.5 }   # plastic flow per group (§4.5):
-    #                           yield and max on ‖S - I‖, creep [1/s]
-
-``copies`` keys: ``count`` (required, 3 integers >= 1), ``spacing`` (required,
-a number or 3 numbers [m]), ``jitter`` (a number or 3 numbers >= 0 [m],
-default 0), ``random_rotation`` (default false), ``seed`` (integer >= 0,
-default 0). Copy (i, j, k) is placed at ``position + (i, j, k) * spacing``
-plus a uniform random offset in [-jitter, +jitter] per axis, and is named
-``NAME_0000``, ``NAME_0001``, ... numbered with i fastest, then j, then k
-(number = i + nx (j + ny k)). With ``random_rotation`` each copy gets a
-uniformly random orientation (R = R_random R_euler). The random numbers come
-from a generator seeded with (seed, index of the [[objects]] table), so a
-scene gives the same copies every run.
-
-Meshes are built or read once per distinct primitive (same parameters) or
-file, and every object using them gets the same arrays, which lets the
-builder reuse their rest-shape work: 10 000 copies build in about a second.
+Every key, its unit and default is in ``docs/scenes.md``; an unknown key
+anywhere is an error, so a typo never falls back to a default. Meshes are
+built or read once per distinct primitive, file or USD prim and shared by the
+objects using them, so 10 000 copies build in about a second.
 """
 
 from __future__ import annotations
@@ -110,7 +29,7 @@ from .builder import (
 from .errors import SceneError
 from .kernels.polar import POLAR_METHODS
 from .kernels.types import FIT_NAMES, MODEL_NAMES, PIN_NAMES
-from .meshes import PRIMITIVES, MeshError, Param, TriMesh, load_mesh, make_primitive
+from .meshes import PRIMITIVES, USD_SUFFIXES, MeshError, Param, TriMesh, load_mesh, make_primitive
 from .model import Collisions, Sleep
 from .scene import (
     DEFAULT_STIFFNESS,
@@ -118,15 +37,17 @@ from .scene import (
     ColliderSpec,
     GroundSettings,
     ObjectSpec,
+    OutputSettings,
     Scene,
     SimulationSettings,
 )
+from .usd_source import UsdMesh, UsdSourceError, read_usd_meshes
 
-__all__ = ["load_scene", "parse_scene"]
+__all__ = ["load_scene", "parse_scene", "scene_from_data"]
 
 _MISSING = object()
 
-_TOP_KEYS = ("simulation", "ground", "collisions", "sleep", "colliders", "objects")
+_TOP_KEYS = ("simulation", "ground", "collisions", "sleep", "output", "colliders", "objects")
 _SLEEP_KEYS = ("distance", "time")
 _COLLISIONS_KEYS = ("thickness", "restitution", "friction", "resolution", "iterations", "max_push_speed")
 _COLLIDER_KEYS = {
@@ -141,12 +62,14 @@ _GROUND_KEYS = ("height", "restitution", "friction", "half_size")
 _OBJECT_KEYS = (
     "name", "mesh", "position", "rotation", "scale", "velocity", "angular_velocity", "mass", "density",
     "model", "stiffness", "alpha", "beta", "damping", "fit", "pinned", "pin", "copies", "clusters",
-    "plasticity",
+    "plasticity", "color",
 )  # fmt: skip
 _PINNED_KEYS = ("indices", "box")
 _CLUSTERS_KEYS = ("cell", "count", "overlap")
 _PLASTICITY_KEYS = ("yield", "creep", "max")
 _COPIES_KEYS = ("count", "spacing", "jitter", "random_rotation", "seed")
+_OUTPUT_KEYS = ("start_frame", "frame_step", "up_axis", "velocities", "normals", "layer")
+_USD_KEYS = ("usd", "prim")
 
 
 # ---------------------------------------------------------------------------
@@ -156,7 +79,7 @@ _COPIES_KEYS = ("count", "spacing", "jitter", "random_rotation", "seed")
 def load_scene(path: str | os.PathLike) -> Scene:
     """Reads and validates a scene file.
 
-    Mesh files named in it are resolved relative to the scene file's folder.
+    Mesh and USD files named in it are resolved relative to the scene file's folder.
 
     Raises:
         SceneError: the file cannot be read, is not TOML, or holds an
@@ -190,8 +113,26 @@ def parse_scene(text: str, *, file: str = "<scene>", base_dir: str | os.PathLike
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(file, None, f"invalid TOML: {exc}") from exc
+    return scene_from_data(data, file=file, base_dir=base_dir)
+
+
+def scene_from_data(
+    data: Mapping[str, Any], *, file: str = "<scene>", base_dir: str | os.PathLike | None = None
+) -> Scene:
+    """Validates a scene already parsed from TOML (a dict of TOML values, as ``tomllib`` gives).
+
+    Args:
+        data: the scene's tables; not modified.
+        file: name used in error messages.
+        base_dir: folder that relative mesh paths start from (default: the current folder).
+
+    Raises:
+        SceneError: an invalid value; the message names ``file`` and the key.
+    """
+    if not isinstance(data, Mapping):
+        raise SceneError(file, None, f"must be a table of scene keys, {_got(data)}")
     reader = _Reader(file, Path(base_dir) if base_dir is not None else Path("."))
-    return reader.scene(data, Path(file) if file != "<scene>" else None)
+    return reader.scene(dict(data), Path(file) if file != "<scene>" else None)
 
 
 # ---------------------------------------------------------------------------
@@ -358,6 +299,10 @@ class _Reader:
         self.file = file
         self.base_dir = base_dir
         self.meshes: dict[tuple, TriMesh] = {}
+        self.usd_meshes: dict[tuple, list[UsdMesh]] = {}
+        self.stages: dict = {}
+        # Per object from USD, in order: (object name, table key, its UsdMesh).
+        self.usd_objects: list[tuple[str, str, UsdMesh]] = []
 
     def fail(self, key: str | None, message: str) -> NoReturn:
         raise SceneError(self.file, key, message)
@@ -401,6 +346,7 @@ class _Reader:
         sleep_table = top.table("sleep", _SLEEP_KEYS)
         sleep = self.sleep(sleep_table) if sleep_table is not None else None
         colliders = self.colliders(data.get("colliders", []))
+        output_table = top.table("output", _OUTPUT_KEYS)
 
         entries = data.get("objects", _MISSING)
         if entries is _MISSING:
@@ -414,10 +360,51 @@ class _Reader:
             objects.extend(self.objects(_Table(self, entry, f"objects[{index}]", _OBJECT_KEYS), index))
             if len(objects) > MAX_OBJECTS:
                 self.fail(f"objects[{index}]", f"the scene has more than {MAX_OBJECTS} objects")
+        output = self.output(output_table) if output_table is not None else OutputSettings()
         return Scene(
             file=self.file, path=path, simulation=simulation, ground=ground, objects=objects,
-            collisions=collisions, colliders=colliders, sleep=sleep,
+            collisions=collisions, colliders=colliders, sleep=sleep, output=output,
         )  # fmt: skip
+
+    def output(self, t: _Table) -> OutputSettings:
+        d = OutputSettings()
+        try:
+            out = OutputSettings(
+                start_frame=t.integer("start_frame", d.start_frame),
+                frame_step=t.integer("frame_step", d.frame_step, ge=1),
+                up_axis=t.string("up_axis", d.up_axis, choices=("Z", "Y")),
+                velocities=t.boolean("velocities", d.velocities),
+                normals=t.boolean("normals", d.normals),
+                layer=t.string("layer", d.layer, choices=("full", "over")),
+            )
+        except ValueError as exc:
+            t.fail(None, str(exc))
+        if out.layer == "over":
+            self.check_over(t)
+        return out
+
+    def check_over(self, t: _Table) -> None:
+        """``layer = "over"``: objects read from USD, one per prim, from layouts of one frame."""
+        if not self.usd_objects:
+            t.fail(
+                "layer",
+                '"over" writes opinions on prims read from USD; no object here has mesh = { usd = ... }',
+            )
+        frames = {
+            (u.mesh.source.usd.up_axis, u.mesh.source.usd.meters_per_unit) for _, _, u in self.usd_objects
+        }
+        if len(frames) > 1:
+            shown = ", ".join(f"{a} up at {_fmt(m)} m per unit" for a, m in sorted(frames))
+            t.fail("layer", f'"over" needs layouts of one up axis and unit; the objects come from {shown}')
+        seen: dict[tuple[str, str], str] = {}
+        for _, key, u in self.usd_objects:
+            ref = (u.mesh.source.usd.file, u.prim)
+            if ref in seen:
+                where = f"{key} has copies of" if seen[ref] == key else f"{seen[ref]} and {key} both read"
+                t.fail("layer", f'"over" writes each object at its source prim; {where} {u.prim}')
+            seen[ref] = key
+            if u.instance_proxy:
+                t.fail("layer", f'"over" cannot write {u.prim} ({key}): it is an instance proxy')
 
     def collisions(self, t: _Table) -> Collisions:
         d = Collisions()
@@ -505,55 +492,80 @@ class _Reader:
         )
 
     def objects(self, t: _Table, index: int) -> list[ObjectSpec]:
-        """The object(s) of one [[objects]] table: one, or its grid of copies."""
-        mesh, default_name = self.mesh(t)
-        name = t.string("name", default_name)
-        if not name.strip():
-            t.fail("name", "must not be empty")
+        """The object(s) of one [[objects]] table: one, a grid of copies, or one per USD Mesh."""
+        sources = self.object_meshes(t)
+        parent = sources[0][2] is not None and sources[0][2].from_parent
+        if parent:
+            prefix = t.string("name") if t.has("name") else None
+            names = [f"{prefix}_{n}" if prefix else n for _, n, _ in sources]
+        else:
+            names = [t.string("name", sources[0][1])]
+        for n in names:
+            if not n.strip():
+                t.fail("name", "must not be empty")
         position = t.vec3("position", [0.0, 0.0, 0.0], unit="m")
         rotation = _euler_xyz_deg(t.vec3("rotation", [0.0, 0.0, 0.0], unit="deg"))
         scale = t.vec3("scale", 1.0, scalar_ok=True, gt=0.0)
         velocity = t.vec3("velocity", [0.0, 0.0, 0.0], unit="m/s")
         angular_velocity = t.vec3("angular_velocity", [0.0, 0.0, 0.0], unit="rad/s")
+        colors = self.colors(t)
 
         if t.has("mass") and t.has("density"):
             t.fail("density", "give mass or density, not both")
-        density = None
-        if t.has("density"):
-            density = t.number("density", gt=0.0, unit="kg/m³")
-            if not (mesh.is_watertight and mesh.volume > 0.0):
-                t.fail(
-                    "density",
-                    "needs a closed, outward-wound mesh to have a volume; this one is not, give mass instead",
-                )
+        density = t.number("density", gt=0.0, unit="kg/m³") if t.has("density") else None
         mass = None if density is not None else t.number("mass", 1.0, gt=0.0, unit="kg")
-
         material = self.material(t)
-        pinned = self.pinned(t, mesh, scale)
         pin = t.string("pin", "clamp", choices=tuple(PIN_NAMES))
-        if t.has("pin") and pinned is None:
+        if t.has("pin") and not t.has("pinned"):
             t.fail("pin", "says how pinned vertices weigh in the fit: give pinned = { ... } too")
         clusters = self.clusters(t)
         plasticity = self.plasticity(t)
-
         copies = t.table("copies", _COPIES_KEYS)
-        base = {
-            "key": t.path,
-            "mesh": mesh,
-            "material": material,
-            "scale": scale,
-            "velocity": velocity,
-            "angular_velocity": angular_velocity,
-            "mass": mass,
-            "density": density,
-            "pinned": pinned,
-            "pin": pin,
-            "clusters": clusters,
-            "plasticity": plasticity,
-        }
-        if copies is None:
-            return [ObjectSpec(name=name, position=position, rotation=rotation, **base)]
+        if copies is not None and parent:
+            copies.fail(
+                None,
+                f"needs a single mesh; {sources[0][2].root} is a parent of {len(sources)} Mesh prims "
+                "(give the path of one Mesh as prim)",
+            )
 
+        out: list[ObjectSpec] = []
+        for m, (mesh, _, usd) in enumerate(sources):
+            if density is not None and not (mesh.is_watertight and mesh.volume > 0.0):
+                what = f"the mesh {usd.prim}" if usd is not None and parent else "this one"
+                t.fail(
+                    "density",
+                    f"needs a closed, outward-wound mesh to have a volume; {what} is not, give mass instead",
+                )
+            base = {
+                "key": t.path,
+                "mesh": mesh,
+                "material": material,
+                "scale": scale,
+                "velocity": velocity,
+                "angular_velocity": angular_velocity,
+                "mass": mass,
+                "density": density,
+                "pinned": self.pinned(t, mesh, scale),
+                "pin": pin,
+                "clusters": clusters,
+                "plasticity": plasticity,
+            }
+            if copies is None:
+                color = colors[m % len(colors)] if colors else None
+                out.append(
+                    ObjectSpec(name=names[m], position=position, rotation=rotation, color=color, **base)
+                )
+            else:
+                out.extend(self.copies(copies, index, names[m], position, rotation, colors, base))
+        for obj, (_, _, usd) in zip(out, sources * (len(out) // len(sources)), strict=True):
+            if usd is not None:
+                self.usd_objects.append((obj.name, t.path, usd))
+        return out
+
+    def copies(
+        self, copies: _Table, index: int, name: str, position, rotation, colors, base: dict
+    ) -> list[ObjectSpec]:
+        """The grid of copies of one object."""
         count = copies.raw("count")
         if not (isinstance(count, list) and len(count) == 3):
             copies.fail("count", f"must be an array of 3 integers [nx, ny, nz], {_got(count)}")
@@ -582,10 +594,28 @@ class _Reader:
                 name=f"{name}_{c:0{width}d}",
                 position=tuple(float(p) for p in grid[c]),
                 rotation=rotation if rotations is None else rotations[c],
+                color=colors[c % len(colors)] if colors else None,
                 **base,
             )
             for c in range(n)
         ]
+
+    def colors(self, t: _Table) -> list[tuple[float, float, float]] | None:
+        """``color``: one [r, g, b], or a list of them (cycled over copies or meshes)."""
+        if not t.has("color"):
+            return None
+        v = t.raw("color")
+        key = t.key("color")
+        hint = "[r, g, b] (linear, each in [0, 1]) or an array of them"
+        if not isinstance(v, list) or not v:
+            self.fail(key, f"must be {hint}, {_got(v)}")
+        entries = [(key, v)] if not isinstance(v[0], list) else [(f"{key}[{i}]", c) for i, c in enumerate(v)]
+        out = []
+        for k, c in entries:
+            if not isinstance(c, list) or len(c) != 3:
+                self.fail(k, f"must be {hint}, {_got(c)}")
+            out.append(tuple(self.number(f"{k}[{i}]", x, ge=0.0, le=1.0) for i, x in enumerate(c)))
+        return out
 
     def clusters(self, t: _Table) -> Clusters | None:
         c = t.table("clusters", _CLUSTERS_KEYS)
@@ -679,14 +709,56 @@ class _Reader:
             return np.flatnonzero(inside)
         p.fail(None, "give indices = [...] or box = [[x0, y0, z0], [x1, y1, z1]]")
 
+    def object_meshes(self, t: _Table) -> list[tuple[TriMesh, str, UsdMesh | None]]:
+        """An object table's meshes with their default names: one, or one per USD Mesh below a prim."""
+        spec = t.raw("mesh")
+        if isinstance(spec, dict) and "usd" in spec:
+            return [(u.mesh, u.name, u) for u in self.usd(spec, t.key("mesh"))]
+        mesh, name = self.mesh(t)
+        return [(mesh, name, None)]
+
+    def usd(self, spec: dict, key: str) -> list[UsdMesh]:
+        """``mesh = { usd = ..., prim = ... }`` (cached per file and prim)."""
+        for other in ("primitive", "path"):
+            if other in spec:
+                self.fail(f"{key}.{other}", "give one of primitive, path or usd")
+        _Table(self, spec, key, _USD_KEYS)
+        raw = spec["usd"]
+        if not isinstance(raw, str) or not raw:
+            self.fail(f"{key}.usd", f"must be a USD file path string, {_got(raw)}")
+        prim = spec.get("prim")
+        if prim is not None and (not isinstance(prim, str) or not prim):
+            self.fail(f"{key}.prim", f'must be a prim path string such as "/World/Props", {_got(prim)}')
+        file = (self.base_dir / Path(raw).expanduser()).resolve()
+        cache_key = (str(file), prim)
+        if cache_key not in self.usd_meshes:
+            try:
+                self.usd_meshes[cache_key] = read_usd_meshes(file, prim, stages=self.stages)
+            except UsdSourceError as exc:
+                self.fail(f"{key}.{exc.key}", str(exc))
+        return self.usd_meshes[cache_key]
+
     def mesh(self, t: _Table) -> tuple[TriMesh, str]:
-        """The object's mesh (cached per primitive or file) and its default name."""
+        """The object's or collider's mesh (cached per primitive or file) and its default name.
+
+        A USD prim with several Meshes below it gives their union (for colliders).
+        """
         spec = t.raw("mesh")
         key = t.key("mesh")
         if not isinstance(spec, dict):
             self.fail(
                 key, f'must be a table, e.g. {{ primitive = "icosphere" }} or {{ path = ... }}, {_got(spec)}'
             )
+        if "usd" in spec:
+            found = self.usd(spec, key)
+            if len(found) == 1:
+                return found[0].mesh, found[0].name
+            offsets = np.cumsum([0] + [u.mesh.n_vertices for u in found[:-1]])
+            union = TriMesh(
+                np.concatenate([u.mesh.vertices for u in found]),
+                np.concatenate([u.mesh.faces + o for u, o in zip(found, offsets, strict=True)]),
+            )
+            return union, found[0].root.rsplit("/", 1)[-1]
         if "primitive" in spec and "path" in spec:
             self.fail(f"{key}.path", "give primitive or path, not both")
         if "path" in spec:
@@ -694,6 +766,12 @@ class _Reader:
             raw = spec["path"]
             if not isinstance(raw, str) or not raw:
                 self.fail(f"{key}.path", f"must be a file path string, {_got(raw)}")
+            if Path(raw).suffix.lower() in USD_SUFFIXES:
+                self.fail(
+                    f"{key}.path",
+                    f'a USD file is read by prim: write mesh = {{ usd = "{raw}", prim = "/World/..." }} '
+                    "(prim defaults to the stage's defaultPrim)",
+                )
             file = (self.base_dir / Path(raw).expanduser()).resolve()
             cache_key = ("path", str(file))
             if cache_key not in self.meshes:
@@ -703,7 +781,11 @@ class _Reader:
                     self.fail(f"{key}.path", str(exc))
             return self.meshes[cache_key], file.stem
         if "primitive" not in spec:
-            self.fail(key, 'give primitive = "icosphere" (or another primitive) or path = "file.obj"')
+            self.fail(
+                key,
+                'give primitive = "icosphere" (or another primitive), path = "file.obj" '
+                'or usd = "layout.usda" (with prim = "/World/...")',
+            )
         kind = spec["primitive"]
         if not isinstance(kind, str) or kind not in PRIMITIVES:
             self.fail(

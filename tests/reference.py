@@ -437,14 +437,14 @@ def nearest_volume_preserving(a0: np.ndarray, aqq: np.ndarray) -> np.ndarray | N
 
     def values(t):
         mu = t * (t - s[2])
-        return np.array([0.5 * (s[0] + np.sqrt(max(s[0] ** 2 + 4 * mu, 0.0))),
-                         0.5 * (s[1] + np.sqrt(max(s[1] ** 2 + 4 * mu, 0.0))), t])  # fmt: skip
+        return np.array([0.5 * (s[0] + np.sqrt(np.maximum(s[0] ** 2 + 4 * mu, 0.0))),
+                         0.5 * (s[1] + np.sqrt(np.maximum(s[1] ** 2 + 4 * mu, 0.0))), t])  # fmt: skip
 
     def g(t):
-        return np.log(values(t)).sum()
+        return np.log(values(t)).sum(axis=0)
 
     grid = np.geomspace(1e-12, 1e6 * max(1.0, abs(s).max()), 4001)
-    gs = np.array([g(t) for t in grid])
+    gs = g(grid)
     best = None
     for i in np.flatnonzero(np.sign(gs[:-1]) != np.sign(gs[1:])):
         lo, hi = grid[i], grid[i + 1]

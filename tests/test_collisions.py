@@ -238,7 +238,7 @@ def test_every_drop_of_the_pile_comes_to_rest_at_2_substeps():
 
 
 @pytest.mark.parametrize("turned", [False, True], ids=["pole_down", "turned"])
-@pytest.mark.parametrize("substeps", [2, 16])
+@pytest.mark.parametrize("substeps", [2, pytest.param(16, marks=pytest.mark.slow)])
 def test_every_drop_of_the_pile_sleeps_at_rest(substeps, turned):
     # The same 8 drops of each pile with [sleep] (kernels/sleep.py, the defaults):
     # every sphere that stays within 10 mm for half a second sleeps, and every

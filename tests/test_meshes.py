@@ -224,16 +224,20 @@ def test_load_roundtrip(tmp_path, ext):
         np.testing.assert_allclose(m.vertices, src.vertices, atol=1e-6)
 
 
-def test_load_keeps_duplicate_vertices_but_drops_unreferenced(tmp_path):
+def test_load_welds_duplicate_vertices_and_keeps_every_point_in_the_source(tmp_path):
     path = tmp_path / "seam.obj"
     # Two triangles meeting along an edge whose vertices are duplicated
     # (v2 == v5, v3 == v6), plus an unreferenced vertex v4 in the middle.
     path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 9 9 9\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 5 7 6\n")
     m = load_mesh(path)
-    assert m.n_vertices == 6
-    assert not np.any(np.all(m.vertices == 9.0, axis=1))
-    np.testing.assert_array_equal(m.vertices[3], [1.0, 0.0, 0.0])
-    assert len(np.unique(m.faces)) == 6
+    # The duplicates are one particle each; the stray point is not simulated.
+    assert m.n_vertices == 4
+    np.testing.assert_array_equal(m.vertices, [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    np.testing.assert_array_equal(m.faces, [[0, 1, 2], [1, 3, 2]])
+    # The source keeps all 7 points; the stray one follows its nearest vertex (1, 1, 0).
+    assert m.source is not None and m.source.point_count == 7
+    np.testing.assert_array_equal(m.source.point_vertex, [0, 1, 2, 3, 1, 2, 3])
+    np.testing.assert_array_equal(m.source.face_vertex_indices, [0, 1, 2, 4, 6, 5])
 
 
 def test_load_ply_drops_unreferenced_keeps_order(tmp_path):
@@ -273,6 +277,9 @@ def test_load_triangulates_quads(tmp_path):
     m = load_mesh(path)
     assert m.n_vertices == 8 and m.n_faces == 12
     assert m.is_watertight and m.volume == pytest.approx(1.0)
+    # The output keeps the quads.
+    np.testing.assert_array_equal(m.source.face_vertex_counts, [4] * 6)
+    np.testing.assert_array_equal(m.source.point_vertex, np.arange(8))
 
 
 def test_load_multi_geometry_scene_concatenates(tmp_path):

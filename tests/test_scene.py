@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -620,8 +621,10 @@ def test_bad_mesh_files(tmp_path):
     (tmp_path / "garbage.stl").write_bytes(b"\x00\x01 not a mesh \xff" * 7)
     (tmp_path / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     (tmp_path / "folder.obj").mkdir()
+    # trimesh raises on the garbage without charset_normalizer (a dependency of requests, which
+    # ray brings) and returns an empty scene with it: either is a one-line refusal.
     for name, fragment in [
-        ("garbage.stl", "cannot read"),
+        ("garbage.stl", r"cannot read|contains no geometry"),
         ("points.obj", "no triangle faces"),
         ("folder.obj", "not a file"),
     ]:
@@ -629,7 +632,7 @@ def test_bad_mesh_files(tmp_path):
         with pytest.raises(SceneError) as info:
             load_scene(path)
         assert info.value.key == "objects[0].mesh.path", name
-        assert fragment in str(info.value) and "\n" not in str(info.value), name
+        assert re.search(fragment, str(info.value)) and "\n" not in str(info.value), name
 
 
 def test_density_needs_a_closed_mesh(tmp_path):

@@ -8,9 +8,10 @@ import os
 import numpy as np
 import pytest
 import trimesh
-from pxr import Sdf, Tf, Usd, UsdGeom, UsdValidation
+from pxr import Kind, Sdf, Tf, Usd, UsdGeom, UsdShade, UsdValidation, Vt
 
 from shapematch_warp.errors import OutputError, SimulationError
+from shapematch_warp.topology import Primvar, SourceTopology, UsdPrimRef
 from shapematch_warp.usd import UsdAnimationWriter
 
 FPS = 30.0
@@ -80,10 +81,17 @@ def test_round_trip(tmp_path, suffix):
 
     expected_times = [float(f) for f in range(NUM_FRAMES)]
     offset = 0
-    for (_, rest, faces), prim_path in zip(meshes, prim_paths, strict=True):
-        assert Sdf.Path(prim_path).GetParentPath() == Sdf.Path("/World")
+    assert Usd.ModelAPI(stage.GetDefaultPrim()).GetKind() == Kind.Tokens.assembly
+    for (name, rest, faces), prim_path in zip(meshes, prim_paths, strict=True):
+        # Each object is a component Xform named after it, its Mesh below.
+        component = stage.GetPrimAtPath(prim_path).GetParent()
+        assert component.GetPath() == Sdf.Path(f"/World/{name}") and component.GetTypeName() == "Xform"
+        assert Usd.ModelAPI(component).GetKind() == Kind.Tokens.component
         mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim_path))
         assert mesh.GetPrim().GetTypeName() == "Mesh"
+        assert mesh.GetDoubleSidedAttr().Get() is False  # both are closed
+        assert mesh.GetDisplayColorPrimvar().GetInterpolation() == UsdGeom.Tokens.constant
+        assert mesh.GetVelocitiesAttr().GetNumTimeSamples() == 0  # none given
         n = len(rest)
 
         counts, indices = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
@@ -143,7 +151,8 @@ def test_names_are_valid_and_unique(tmp_path):
         ground = writer.add_ground(0.0, 1.0)
         paths = [writer.add_mesh(name, points, faces) for name in ("ball", "ball", "my ball!", "Ground", "")]
         paths.append(writer.add_static_mesh("ball", points, faces))
-    names = [Sdf.Path(p).name for p in [ground, *paths]]
+    names = [Sdf.Path(p).name for p in [ground, paths[-1]]]
+    names[1:1] = [Sdf.Path(p).GetParentPath().name for p in paths[:-1]]
     assert len(set(names)) == len(names)
     assert all(Tf.IsValidIdentifier(name) for name in names)
     assert names[:3] == ["Ground", "ball", "ball_1"]
@@ -172,7 +181,7 @@ def test_streams_to_disk_while_writing(tmp_path):
     rest = np.concatenate([points for _, points, _ in meshes])
     frames = _frames(rest, 20)
     # flush_bytes=1 saves after every frame, exercising the incremental path.
-    with UsdAnimationWriter(path, fps=FPS, end_frame=19, flush_bytes=1) as writer:
+    with UsdAnimationWriter(path, fps=FPS, end_frame=19, flush_bytes=1, velocities=False) as writer:
         for name, points, faces in meshes:
             writer.add_mesh(name, points, faces)
         sizes = []
@@ -185,7 +194,7 @@ def test_streams_to_disk_while_writing(tmp_path):
     # Saves get rarer as the sample tables grow, but the file keeps growing.
     assert sizes == sorted(sizes) and len(set(sizes)) >= 5
     stage = Usd.Stage.Open(str(path))
-    points_attr = UsdGeom.Mesh(stage.GetPrimAtPath("/World/box")).GetPointsAttr()
+    points_attr = UsdGeom.Mesh(stage.GetPrimAtPath("/World/box/box")).GetPointsAttr()
     assert points_attr.GetNumTimeSamples() == 20
     for frame, points in enumerate(frames):
         np.testing.assert_array_equal(np.asarray(points_attr.Get(frame)), points[-8:].astype(np.float32))
@@ -219,7 +228,7 @@ def test_failed_run_keeps_existing_file(tmp_path, suffix):
     assert os.listdir(tmp_path) == [path.name]
     # A successful run replaces it.
     _write(path)
-    assert Usd.Stage.Open(str(path)).GetPrimAtPath("/World/ball").IsValid()
+    assert Usd.Stage.Open(str(path)).GetPrimAtPath("/World/ball/ball").IsValid()
     assert os.listdir(tmp_path) == [path.name]
 
 
@@ -284,3 +293,228 @@ def test_invalid_use_is_rejected(tmp_path):
             writer.add_mesh("late", points, faces)
     stage = Usd.Stage.Open(str(tmp_path / "a.usd"))
     assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1, 2)
+
+
+# -- shot-ready output: sources, primvars, velocities, normals, axes, layers --
+
+
+def _split_cube():
+    """A unit cube as DCC tools export it: 6 quads over 24 points split at the UV seams.
+
+    Returns (vertices [8, 3], triangles [12, 3], SourceTopology of 24 points).
+    """
+    corners = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=np.float64)
+    quads = np.array([[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]])
+    point_vertex = quads.ravel()  # each quad has its own 4 points
+    indices = np.arange(24)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    st = Primvar(
+        "st", "texCoord2f[]", np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float), "faceVarying", indices % 4
+    )
+    normals = Primvar(
+        "normals",
+        "normal3f[]",
+        np.repeat(np.cross(*(corners[quads[:, k]] - corners[quads[:, 0]] for k in (1, 2))), 4, axis=0),
+        "faceVarying",
+    )
+    source = SourceTopology(
+        np.full(6, 4, np.int32), indices.astype(np.int32), point_vertex.astype(np.int32), (st, normals)
+    )
+    return corners, tris, source
+
+
+def test_source_topology_primvars_and_hard_normals(tmp_path):
+    corners, tris, source = _split_cube()
+    path = tmp_path / "cube.usda"
+    moved = corners * [1.0, 2.0, 1.0] + [0.0, 0.0, 3.0]  # stretched along y, lifted
+    with UsdAnimationWriter(path, fps=FPS, end_frame=1) as writer:
+        mesh_path = writer.add_mesh("cube", corners, tris, source=source)
+        assert (writer.num_vertices, writer.num_points) == (8, 24)
+        writer.write_frame(0, corners)
+        writer.write_frame(1, moved, np.tile([0.0, 0.0, -1.0], (8, 1)))
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(mesh_path))
+    # The source's own topology, point for point.
+    np.testing.assert_array_equal(mesh.GetFaceVertexCountsAttr().Get(), [4] * 6)
+    np.testing.assert_array_equal(mesh.GetFaceVertexIndicesAttr().Get(), np.arange(24))
+    np.testing.assert_array_equal(
+        np.asarray(mesh.GetPointsAttr().Get(1)), moved[source.point_vertex].astype(np.float32)
+    )
+    np.testing.assert_array_equal(np.asarray(mesh.GetVelocitiesAttr().Get(1))[:, 2], -1.0)
+    assert mesh.GetVelocitiesAttr().GetTimeSamples() == [1.0]
+    st = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
+    assert (
+        st.GetInterpolation() == UsdGeom.Tokens.faceVarying
+        and st.GetTypeName() == Sdf.ValueTypeNames.TexCoord2fArray
+    )
+    np.testing.assert_array_equal(st.ComputeFlattened()[5], (1.0, 0.0))
+    # Hard edges stay hard: every corner's normal is its (axis-aligned) face's.
+    assert mesh.GetNormalsInterpolation() == UsdGeom.Tokens.faceVarying
+    n = np.asarray(mesh.GetNormalsAttr().Get(1))
+    counts = (np.abs(n) > 0.999).sum(axis=1)
+    np.testing.assert_array_equal(counts, 1)
+    points = np.asarray(mesh.GetPointsAttr().Get(1)).reshape(6, 4, 3)
+    centre = points.reshape(-1, 3).mean(axis=0)
+    # Outward: each face's normal points away from the cube's centre.
+    assert np.all(np.einsum("fj,fj->f", n.reshape(6, 4, 3)[:, 0], points.mean(axis=1) - centre) > 0)
+    assert mesh.GetDoubleSidedAttr().Get() is False
+    assert _error_free_validation(stage) == []
+
+
+def test_smooth_vertex_normals_and_y_up(tmp_path):
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    x = ball.vertices + np.array([0.0, 0.0, 2.0])
+    v = np.tile([1.0, 2.0, 3.0], (len(x), 1))
+    path = tmp_path / "ball.usd"
+    with UsdAnimationWriter(path, fps=FPS, end_frame=0, up_axis="Y", normals=True) as writer:
+        writer.add_mesh("ball", x, ball.faces)
+        writer.add_ground(0.0, 3.0)
+        writer.write_frame(0, x, v)
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/ball/ball"))
+    points = np.asarray(mesh.GetPointsAttr().Get(0))
+    # Z up (x, y, z) is Y up (x, z, -y): the ball sits 2 m up the Y axis.
+    np.testing.assert_array_equal(points, np.stack([x[:, 0], x[:, 2], -x[:, 1]], axis=1).astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(mesh.GetVelocitiesAttr().Get(0))[0], (1.0, 3.0, -2.0))
+    assert mesh.GetNormalsInterpolation() == UsdGeom.Tokens.vertex
+    n = np.asarray(mesh.GetNormalsAttr().Get(0))
+    radial = (points - [0.0, 2.0, 0.0]) / np.linalg.norm(points - [0.0, 2.0, 0.0], axis=1, keepdims=True)
+    assert np.einsum("ij,ij->i", n, radial).min() > 0.99
+    ground = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath("/World/Ground")).GetPointsAttr().Get())
+    np.testing.assert_array_equal(ground[:, 1], 0.0)
+    assert _error_free_validation(stage) == []
+
+
+def _layout(path, up_axis="Z", meters_per_unit=1.0):
+    """A layout an artist might hand over: a moved parent, a cube with its own transform, a material."""
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, up_axis)
+    UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
+    world = UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(world.GetPrim())
+    props = UsdGeom.Xform.Define(stage, "/World/Props")
+    props.AddTranslateOp().Set((10.0, 0.0, 0.0))
+    crate = UsdGeom.Mesh.Define(stage, "/World/Props/Crate")
+    crate.AddTranslateOp().Set((0.0, 5.0, 1.0))
+    corners, _, source = _split_cube()
+    crate.CreatePointsAttr(corners[source.point_vertex].astype(np.float32))
+    crate.CreateFaceVertexCountsAttr(source.face_vertex_counts)
+    crate.CreateFaceVertexIndicesAttr(source.face_vertex_indices)
+    st = source.primvar("st")
+    pv = UsdGeom.PrimvarsAPI(crate).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, "faceVarying")
+    pv.Set(st.values.astype(np.float32))
+    pv.SetIndices(Vt.IntArray(st.indices.tolist()))
+    material = UsdShade.Material.Define(stage, "/World/Looks/Wood")
+    UsdShade.MaterialBindingAPI.Apply(crate.GetPrim()).Bind(material)
+    stage.Save()
+    world_points = np.asarray(crate.GetPointsAttr().Get()) + np.array([10.0, 5.0, 1.0])
+    return world_points, source
+
+
+def test_animation_layer_composes_over_the_layout(tmp_path):
+    layout = tmp_path / "layout.usda"
+    world_points, source = _layout(layout)
+    corners, tris, _ = _split_cube()
+    rest = corners + np.array([10.0, 5.0, 1.0])
+    ref = SourceTopology(
+        source.face_vertex_counts, source.face_vertex_indices, source.point_vertex, source.primvars,
+        UsdPrimRef(str(layout), "/World/Props/Crate"),
+    )  # fmt: skip
+    np.testing.assert_array_equal(rest[ref.point_vertex], world_points)
+    frames = [rest + np.array([0.0, 0.0, -0.1 * f]) for f in range(3)]
+    anim = tmp_path / "anim.usd"
+    with UsdAnimationWriter(anim, fps=FPS, start_frame=1001, end_frame=1003, layer="over") as writer:
+        writer.add_mesh("Crate", rest, tris, source=ref)
+        for f, x in enumerate(frames):
+            writer.write_frame(1001 + f, x, np.tile([0.0, 0.0, -6.0], (8, 1)))
+    # The animation layer alone holds only overs.
+    alone = Usd.Stage.Open(str(anim))
+    assert all(p.GetSpecifier() == Sdf.SpecifierOver for p in alone.TraverseAll())
+    # The layout's transforms stay the layout's: the points are the prim's local ones.
+    assert not any(
+        a.GetName().startswith("xformOp") for p in alone.TraverseAll() for a in p.GetAuthoredAttributes()
+    )
+    assert alone.GetDefaultPrim().GetPath() == Sdf.Path("/World")
+
+    shot = Usd.Stage.CreateInMemory()
+    # Same time codes per second as the animation, or USD rescales its samples.
+    shot.SetTimeCodesPerSecond(FPS)
+    shot.GetRootLayer().subLayerPaths = [str(anim), str(layout)]
+    crate = UsdGeom.Mesh(shot.GetPrimAtPath("/World/Props/Crate"))
+    assert crate.GetPrim().IsDefined()
+    # The artist's material, UVs and hierarchy are untouched.
+    assert (
+        UsdShade.MaterialBindingAPI(crate.GetPrim()).ComputeBoundMaterial()[0].GetPath()
+        == "/World/Looks/Wood"
+    )
+    assert UsdGeom.PrimvarsAPI(crate).GetPrimvar("st").IsIndexed()
+    assert shot.GetPrimAtPath("/World/Props").GetParent().GetPath() == Sdf.Path("/World")
+    for f, x in enumerate(frames):
+        t = Usd.TimeCode(1001 + f)
+        to_world = np.asarray(UsdGeom.XformCache(t).GetLocalToWorldTransform(crate.GetPrim()))
+        local = np.asarray(crate.GetPointsAttr().Get(t), dtype=np.float64)
+        composed = local @ to_world[:3, :3] + to_world[3, :3]
+        np.testing.assert_allclose(composed, x[ref.point_vertex], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(crate.GetVelocitiesAttr().Get(1002))[:, 2], -6.0)
+    # The source had (hard) normals: recomputed per frame, outward, in the prim's primvars:normals.
+    normals = UsdGeom.PrimvarsAPI(crate).GetPrimvar("normals")
+    assert normals.GetInterpolation() == UsdGeom.Tokens.faceVarying and not normals.IsIndexed()
+    n = np.asarray(normals.Get(1002)).reshape(6, 4, 3)
+    faces = np.asarray(crate.GetPointsAttr().Get(1002))[np.asarray(ref.face_vertex_indices)].reshape(6, 4, 3)
+    outward = faces.mean(axis=1) - faces.reshape(-1, 3).mean(axis=0)
+    assert np.all(np.einsum("fj,fj->f", n[:, 0], outward) > 0.49)
+
+
+def test_animation_layer_writes_in_the_layouts_frame(tmp_path):
+    """A Y-up, centimetre layout gets its points back in Y up and centimetres."""
+    layout = tmp_path / "layout.usda"
+    _layout(layout, up_axis="Y", meters_per_unit=0.01)
+    corners, tris, source = _split_cube()
+    ref = SourceTopology(
+        source.face_vertex_counts, source.face_vertex_indices, source.point_vertex, (),
+        UsdPrimRef(str(layout), "/World/Props/Crate", "Y", 0.01),
+    )  # fmt: skip
+    anim = tmp_path / "anim.usda"
+    with UsdAnimationWriter(anim, fps=FPS, end_frame=0, layer="over", up_axis="Y", meters_per_unit=0.01) as w:
+        w.add_mesh("Crate", corners, tris, source=ref)
+        w.write_frame(0, corners)
+    stage = Usd.Stage.Open(str(anim))
+    assert UsdGeom.GetStageUpAxis(stage) == "Y" and UsdGeom.GetStageMetersPerUnit(stage) == 0.01
+    shot = Usd.Stage.CreateInMemory()
+    shot.SetTimeCodesPerSecond(FPS)
+    shot.GetRootLayer().subLayerPaths = [str(anim), str(layout)]
+    crate = shot.GetPrimAtPath("/World/Props/Crate")
+    to_world = np.asarray(UsdGeom.XformCache(0).GetLocalToWorldTransform(crate))
+    local = np.asarray(crate.GetAttribute("points").Get(0), dtype=np.float64)
+    expected = np.stack([corners[:, 0], corners[:, 2], -corners[:, 1]], axis=1)[ref.point_vertex] * 100.0
+    np.testing.assert_allclose(local @ to_world[:3, :3] + to_world[3, :3], expected, atol=1e-4)
+
+
+def test_animation_layer_follows_an_animated_layout_transform(tmp_path):
+    """Where the layout moves a parent over time, each frame's local points undo that frame's transform."""
+    layout = tmp_path / "layout.usda"
+    _layout(layout)
+    stage = Usd.Stage.Open(str(layout))
+    translate = UsdGeom.Xformable(stage.GetPrimAtPath("/World/Props")).GetOrderedXformOps()[0]
+    for t in range(3):
+        translate.Set((10.0 + t, 0.0, 0.0), t)
+    stage.Save()
+    corners, tris, source = _split_cube()
+    ref = SourceTopology(
+        source.face_vertex_counts, source.face_vertex_indices, source.point_vertex, (),
+        UsdPrimRef(str(layout), "/World/Props/Crate"),
+    )  # fmt: skip
+    frames = [corners + np.array([0.0, 0.0, 2.0 - 0.5 * t]) for t in range(3)]
+    anim = tmp_path / "anim.usd"
+    with UsdAnimationWriter(anim, fps=FPS, end_frame=2, layer="over") as writer:
+        writer.add_mesh("Crate", corners, tris, source=ref)
+        for t, x in enumerate(frames):
+            writer.write_frame(t, x)
+    shot = Usd.Stage.CreateInMemory()
+    shot.SetTimeCodesPerSecond(FPS)
+    shot.GetRootLayer().subLayerPaths = [str(anim), str(layout)]
+    crate = shot.GetPrimAtPath("/World/Props/Crate")
+    for t, x in enumerate(frames):
+        to_world = np.asarray(UsdGeom.XformCache(t).GetLocalToWorldTransform(crate))
+        local = np.asarray(crate.GetAttribute("points").Get(t), dtype=np.float64)
+        np.testing.assert_allclose(local @ to_world[:3, :3] + to_world[3, :3], x[ref.point_vertex], atol=1e-5)

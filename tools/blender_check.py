@@ -8,10 +8,11 @@ the project; run it from its own environment, e.g.::
         --frames 0 10 --size 1 1 1 --displacement 0 0 1 --ignore Ground
 
 For every imported mesh object it prints the world-space bounding-box size
-and centre [m] at the first and last frame of the scene, and whether the mesh
-is animated (a Mesh Sequence Cache modifier reading the USD file). It exits
-with status 1 if any check given on the command line fails, 2 if the file
-cannot be imported.
+and centre [m] at the first and last frame of the scene, whether the mesh is
+animated (a Mesh Sequence Cache modifier reading the USD file), its parent,
+its colour attributes, UV maps and whether the evaluated mesh carries the
+file's velocities. It exits with status 1 if any check given on the command
+line fails, 2 if the file cannot be imported.
 
 Blender 5.0 does not take the frame rate from the file (the scene keeps its
 own, 24 fps by default) but reads time code N at frame N, so frames are
@@ -48,6 +49,16 @@ def _is_animated(obj) -> bool:
     return any(m.type == "MESH_SEQUENCE_CACHE" for m in obj.modifiers)
 
 
+def _velocity_attribute(obj, depsgraph) -> str | None:
+    """Name of the velocity attribute Blender read from the file into the evaluated mesh, or None."""
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        return next((a.name for a in mesh.attributes if a.name in ("velocity", "velocities")), None)
+    finally:
+        evaluated.to_mesh_clear()
+
+
 def _close(got: Vector, want: list[float], tolerance: float) -> bool:
     return all(abs(g - w) <= tolerance * max(1.0, abs(w)) for g, w in zip(got, want, strict=True))
 
@@ -74,6 +85,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--ignore", action="append", default=[], help="object name exempt from checks (repeatable)"
     )
+    parser.add_argument("--colors", action="store_true", help="every mesh has a colour attribute")
+    parser.add_argument("--uvs", action="store_true", help="every mesh has a UV map")
+    parser.add_argument(
+        "--velocities", action="store_true", help="every animated mesh carries the file's velocities"
+    )
+    parser.add_argument("--parented", action="store_true", help="every mesh has a parent object (its Xform)")
     args = parser.parse_args(argv)
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -117,13 +134,28 @@ def main(argv: list[str] | None = None) -> int:
         size1 = bounds[obj.name, end][1] - bounds[obj.name, end][0]
         centre0 = (bounds[obj.name, start][1] + bounds[obj.name, start][0]) / 2
         centre1 = (bounds[obj.name, end][1] + bounds[obj.name, end][0]) / 2
+        scene.frame_set(start + 1 if end > start else start)
+        velocity = _velocity_attribute(obj, depsgraph) if animated else None
+        parent = obj.parent.name if obj.parent is not None else None
+        colors = [a.name for a in obj.data.color_attributes]
+        uvs = [u.name for u in obj.data.uv_layers]
         print(
-            f"{obj.name}: animated={animated}, {len(obj.data.vertices)} vertices\n"
+            f"{obj.name}: animated={animated}, {len(obj.data.vertices)} vertices, "
+            f"{len(obj.data.polygons)} faces, parent={parent}\n"
+            f"  colours {colors}, UV maps {uvs}, velocity attribute {velocity}\n"
             f"  frame {start}: size {_fmt(size0)} m, centre {_fmt(centre0)} m\n"
             f"  frame {end}: size {_fmt(size1)} m, centre {_fmt(centre1)} m"
         )
         if obj.name in args.ignore:
             continue
+        if args.colors and not colors:
+            failures.append(f"{obj.name}: no colour attribute")
+        if args.uvs and not uvs:
+            failures.append(f"{obj.name}: no UV map")
+        if args.velocities and animated and velocity is None:
+            failures.append(f"{obj.name}: no velocities")
+        if args.parented and parent is None:
+            failures.append(f"{obj.name}: no parent")
         if args.size and not _close(size0, args.size, args.tolerance):
             failures.append(f"{obj.name}: size {_fmt(size0)} m at frame {start}, expected {args.size}")
         if args.displacement:
