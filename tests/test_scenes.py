@@ -12,9 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Usd, UsdGeom
+from pxr import Kind, Usd, UsdGeom
 
 from shapematch_warp.run import run_scene
+from shapematch_warp.scene import OutputSettings
 from shapematch_warp.scene_file import load_scene
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
@@ -28,11 +29,13 @@ FRAMES = {
     "plastic_drop": 8,
     "pile": 3,
     "stack": 8,
+    "props": 8,
 }
 
 
 def test_every_shipped_scene_is_covered():
-    assert {p.stem for p in SCENES.glob("*.toml")} == set(FRAMES)
+    # scenes/sweep_*.toml are sweep files (tests/test_sweep.py loads them).
+    assert {p.stem for p in SCENES.glob("*.toml") if not p.stem.startswith("sweep_")} == set(FRAMES)
 
 
 @pytest.mark.parametrize("name", sorted(FRAMES))
@@ -40,7 +43,8 @@ def test_scene_writes_a_sound_animation(tmp_path, name):
     scene = load_scene(SCENES / f"{name}.toml")
     frames = FRAMES[name]
     out = tmp_path / f"{name}.usd"
-    summary = run_scene(scene, out, frames=frames, device="cpu")
+    # A full layer from frame 0 whatever the scene's [output] (tests/test_output.py has those).
+    summary = run_scene(scene, out, frames=frames, device="cpu", output_settings=OutputSettings())
     assert summary.output == out and summary.frames == frames
     assert summary.objects == len(scene.objects) and summary.vertices == scene.vertex_count
 
@@ -49,23 +53,27 @@ def test_scene_writes_a_sound_animation(tmp_path, name):
     assert stage.GetTimeCodesPerSecond() == scene.simulation.fps
     assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
     world = stage.GetPrimAtPath("/World")
-    meshes = [UsdGeom.Mesh(p) for p in world.GetChildren() if p.IsA(UsdGeom.Mesh)]
-    ground = [m for m in meshes if m.GetPrim().GetName() == "Ground"]
-    # Animated meshes are the objects; the ground and the colliders are static.
-    bodies = [m for m in meshes if m.GetPointsAttr().GetNumTimeSamples() > 0]
-    static = [m.GetPrim().GetName() for m in meshes if m.GetPointsAttr().GetNumTimeSamples() == 0]
-    assert len(ground) == (scene.ground is not None)
-    assert sorted(static) == sorted(["Ground"] * len(ground) + [c.name for c in scene.colliders])
-    # One prim per object, in order, with the object's mesh.
-    assert len(bodies) == len(scene.objects)
-    assert [m.GetPrim().GetName() for m in bodies] == [o.name for o in scene.objects]
+    assert Usd.ModelAPI(world).GetKind() == Kind.Tokens.assembly
+    static = [p.GetName() for p in world.GetChildren() if p.IsA(UsdGeom.Mesh)]
+    components = [p for p in world.GetChildren() if Usd.ModelAPI(p).GetKind() == Kind.Tokens.component]
+    # Static meshes are the ground and the colliders; each object is a component with its mesh.
+    assert sorted(static) == sorted(
+        ["Ground"] * (scene.ground is not None) + [c.name for c in scene.colliders]
+    )
+    assert len(static) + len(components) == len(world.GetChildren())
+    assert [p.GetName() for p in components] == [o.name for o in scene.objects]
+    bodies = [UsdGeom.Mesh(p.GetChild(p.GetName())) for p in components]
     height = scene.ground.height if scene.ground is not None else -np.inf
     for mesh, obj in zip(bodies, scene.objects, strict=True):
         points = mesh.GetPointsAttr()
         assert points.GetTimeSamples() == list(range(frames + 1))
-        assert len(mesh.GetFaceVertexIndicesAttr().Get()) == 3 * obj.mesh.n_faces
+        source = obj.mesh.source
+        corners = len(source.face_vertex_indices) if source is not None else 3 * obj.mesh.n_faces
+        assert len(mesh.GetFaceVertexIndicesAttr().Get()) == corners
         x = np.stack([np.asarray(points.Get(t)) for t in range(frames + 1)])
-        assert x.shape == (frames + 1, obj.mesh.n_vertices, 3)
+        n = source.point_count if source is not None else obj.mesh.n_vertices
+        assert x.shape == (frames + 1, n, 3)
+        assert mesh.GetVelocitiesAttr().GetTimeSamples() == list(range(frames + 1))
         assert np.all(np.isfinite(x)), obj.name
         assert x[..., 2].min() >= height - 1e-5, obj.name
 
