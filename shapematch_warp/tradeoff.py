@@ -28,8 +28,10 @@ Material parameters are physical (k [1/s²], c [1/s]): changing substeps
 changes the accuracy, not the material, except where alpha = min(1, k h²)
 saturates at 1 (coarse steps, stiff materials). Such runs are flagged.
 
-Outputs in DIR: ``tradeoff.csv``, ``tradeoff.md`` and, with matplotlib,
-``tradeoff.png`` (error against cost, log-log, Pareto front marked).
+Outputs in DIR: ``tradeoff.csv`` (a row per run, written as the run
+finishes; the ``pareto`` column is filled in at the end), ``tradeoff.md``
+and, with matplotlib, ``tradeoff.png`` (error against cost, log-log, Pareto
+front marked).
 """
 
 from __future__ import annotations
@@ -54,11 +56,14 @@ from .scene_file import load_scene
 __all__ = [
     "ARITHMETIC",
     "SUBSTEPS",
+    "CsvLog",
     "Knobs",
     "Reference",
     "RunResult",
     "main",
+    "object_errors",
     "object_sizes",
+    "object_vertex_starts",
     "pareto_front",
     "reference_run",
     "simulate",
@@ -346,6 +351,30 @@ def _distances(x: np.ndarray, ref: np.ndarray, size: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d), d, np.inf)
 
 
+def object_vertex_starts(scene: Scene) -> np.ndarray:
+    """Index of each object's first vertex in a run's positions, and the vertex count last [O + 1]."""
+    return np.concatenate([[0], np.cumsum([o.mesh.n_vertices for o in scene.objects])])
+
+
+def object_errors(x: np.ndarray, ref: np.ndarray, size: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """RMS vertex distance from ``ref`` / L of each object at each frame, shape [F, O].
+
+    Args:
+        x: positions [m], shape [F, V, 3].
+        ref: reference positions [m], same shape.
+        size: L per vertex [m] (:func:`object_sizes`).
+        starts: :func:`object_vertex_starts`.
+
+    The RMS over frames of one column is the object's RMS over all its
+    vertices and frames (the measure of :class:`RunResult`, per object);
+    a diverged object's entries are inf.
+    """
+    d = _distances(x, ref, size)
+    with np.errstate(invalid="ignore", over="ignore"):
+        sums = np.add.reduceat(d * d, starts[:-1], axis=1)
+        return np.sqrt(sums / np.diff(starts))
+
+
 def first_contact(scene: Scene, x: np.ndarray, size: np.ndarray) -> int | None:
     """First frame where a vertex is within ``CONTACT_TOL`` L of the ground (None: no ground, no contact)."""
     if scene.ground is None:
@@ -513,10 +542,12 @@ def measure_scene(
     friction: float | None = None,
     device=None,
     log: Callable[[str], None] = print,
+    on_result: Callable[[RunResult], None] | None = None,
 ) -> SceneReport:
     """Measures every run of one scene file (see the module docstring).
 
-    ``friction`` replaces the ground's friction coefficient (None: the scene's).
+    ``friction`` replaces the ground's friction coefficient (None: the scene's);
+    ``on_result`` is called with each run as soon as it is measured.
     """
     full = load_scene(path)
     scene = subset_scene(full, max_objects)
@@ -564,6 +595,8 @@ def measure_scene(
             threads=threads,
         )
         report.runs.append(r)
+        if on_result is not None:
+            on_result(r)
         cost = f"{r.seconds_per_second:8.4f} s/s"
         log(f"  {knobs.label:<34} {cost}  rms {r.rms_error:.3g}  max {r.max_error:.3g}")
     for variant in dict.fromkeys(k.variant for k in plan):
@@ -588,25 +621,56 @@ CSV_FIELDS = (
 )  # fmt: skip
 
 
+def _csv_row(r: RunResult, pareto: bool | str) -> list:
+    k = r.knobs
+    iters = k.polar_iterations if k.polar == "iterative" else ""
+    acc = k.accumulate64 if k.precision == "float32" else ""
+    return [
+        r.scene, k.substeps, k.precision, k.polar, iters, acc, k.model or "scene", k.fit or "scene",
+        f"{r.seconds_per_second:.6g}", f"{r.vertex_steps_per_second:.6g}",
+        f"{r.rms_error:.6g}", f"{r.max_error:.6g}", f"{r.contact_rms:.6g}",
+        f"{r.contact_max:.6g}", f"{r.kh2_max:.4g}", r.saturated, pareto,
+    ]  # fmt: skip
+
+
+class CsvLog:
+    """``tradeoff.csv`` written row by row: each run is on disk as soon as it is measured.
+
+    The ``pareto`` column stays empty until :func:`write_csv` rewrites the
+    file at the end (the front needs every run of the scene), so a run
+    killed half-way keeps every row it measured.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._file = open(path, "w", newline="")
+        self._writer = csv.writer(self._file)
+        self._writer.writerow(CSV_FIELDS)
+        self._file.flush()
+
+    def write(self, r: RunResult) -> None:
+        """Appends ``r`` and flushes it to the file."""
+        self._writer.writerow(_csv_row(r, ""))
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
 def write_csv(reports: Sequence[SceneReport], path: Path) -> None:
-    """All runs of all scenes, one row each (errors relative to the RMS rest radius)."""
-    with open(path, "w", newline="") as f:
+    """All runs of all scenes, one row each (errors relative to the RMS rest radius).
+
+    Written to a temporary file renamed over ``path``, so that the rows
+    already there survive an interrupt.
+    """
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(CSV_FIELDS)
         for rep in reports:
             for r in rep.runs:
-                k = r.knobs
-                iters = k.polar_iterations if k.polar == "iterative" else ""
-                acc = k.accumulate64 if k.precision == "float32" else ""
-                w.writerow(
-                    [
-                        r.scene, k.substeps, k.precision, k.polar, iters, acc, k.model or "scene",
-                        k.fit or "scene",
-                        f"{r.seconds_per_second:.6g}", f"{r.vertex_steps_per_second:.6g}",
-                        f"{r.rms_error:.6g}", f"{r.max_error:.6g}", f"{r.contact_rms:.6g}",
-                        f"{r.contact_max:.6g}", f"{r.kh2_max:.4g}", r.saturated, r.pareto,
-                    ]
-                )  # fmt: skip
+                w.writerow(_csv_row(r, r.pareto))
+    os.replace(tmp, path)
 
 
 def _g(x: float, digits: int = 3) -> str:
@@ -830,23 +894,28 @@ def main(argv: list[str] | None = None) -> int:
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    reports = [
-        measure_scene(
-            s,
-            frames=frames,
-            max_objects=args.objects,
-            ref_start=ref_start,
-            ref_max=ref_max,
-            ref_tol=args.ref_tol,
-            threads=args.threads,
-            quick=args.quick,
-            families=args.knobs,
-            friction=args.friction,
-            device=args.device,
-            log=log,
-        )
-        for s in scenes
-    ]
+    rows = CsvLog(out / "tradeoff.csv")
+    try:
+        reports = [
+            measure_scene(
+                s,
+                frames=frames,
+                max_objects=args.objects,
+                ref_start=ref_start,
+                ref_max=ref_max,
+                ref_tol=args.ref_tol,
+                threads=args.threads,
+                quick=args.quick,
+                families=args.knobs,
+                friction=args.friction,
+                device=args.device,
+                log=log,
+                on_result=rows.write,
+            )
+            for s in scenes
+        ]
+    finally:
+        rows.close()
     write_csv(reports, out / "tradeoff.csv")
     png = out / "tradeoff.png"
     plotted = plot(reports, png)

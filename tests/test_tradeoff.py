@@ -178,3 +178,37 @@ def test_cli_quality_flag(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cli_main(["run", str(path), "--quality", "draft", "--no-write"])
     assert exc.value.code == 2
+
+
+BALL = """
+[simulation]
+frames = 2
+[ground]
+[[objects]]
+mesh = { primitive = "icosphere", subdivisions = 1, radius = 0.3 }
+position = [0, 0, 0.5]
+model = "quadratic"
+"""
+
+
+def test_csv_rows_are_on_disk_as_each_run_finishes(tmp_path, monkeypatch):
+    """A run interrupted after two measurements leaves the header and those two rows."""
+    path, out = tmp_path / "ball.toml", tmp_path / "report"
+    path.write_text(BALL)
+    on_disk = []
+    real = tradeoff.measure
+
+    def measure(*args, **kwargs):
+        on_disk.append(len(list(csv.reader(open(out / "tradeoff.csv")))))
+        if len(on_disk) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tradeoff, "measure", measure)
+    with pytest.raises(KeyboardInterrupt):
+        tradeoff.main([str(path), "--quick", "--frames", "2", "--out", str(out)])
+    assert on_disk == [1, 2, 3]  # the header, then a row per finished run
+    rows = list(csv.DictReader(open(out / "tradeoff.csv")))
+    assert [r["substeps"] for r in rows] == ["1", "1"] and all(r["pareto"] == "" for r in rows)
+    assert float(rows[0]["rms_error"]) > 0
+    assert not (out / "tradeoff.md").exists()
