@@ -58,6 +58,11 @@ def number_above(bound: float):
     return lambda text: _number(text, lambda x: x > bound, f"> {bound:g}")
 
 
+def number_between(low: float, high: float):
+    """An argparse ``type`` for finite numbers in the open interval (``low``, ``high``)."""
+    return lambda text: _number(text, lambda x: low < x < high, f"in ({low:g}, {high:g})")
+
+
 def number_at_least(bound: float):
     """An argparse ``type`` for finite numbers >= ``bound``."""
     return lambda text: _number(text, lambda x: x >= bound, f">= {bound:g}")

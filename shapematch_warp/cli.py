@@ -33,7 +33,15 @@ import threading
 import time
 from typing import TextIO
 
-from .args import byte_size, handling_sigterm, init_warp, int_at_least, number_above, resolve_device
+from .args import (
+    byte_size,
+    handling_sigterm,
+    init_warp,
+    int_at_least,
+    number_above,
+    number_between,
+    resolve_device,
+)
 from .errors import ShapematchError, SimulationError
 from .meshes import MeshError
 from .quality import QUALITY_PRESETS
@@ -98,6 +106,13 @@ class ProgressBar:
         rate = frame / elapsed if elapsed > 0 and frame else 0.0
         eta = (frames - frame) / rate if rate > 0 else 0.0
         self._draw(f"[{bar}] {frame}/{frames} frames  {rate:6.1f} fps  ETA {eta:5.0f} s")
+
+    def clear(self) -> None:
+        """Erases the bar's line (a message that is done with)."""
+        if self._drawn:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+            self._drawn = False
 
     def close(self) -> None:
         """Ends the bar's line, so that what follows starts on a fresh one."""
@@ -202,11 +217,20 @@ def _register_run(subparsers) -> None:
     )
     p.add_argument("--device", metavar="DEVICE", help="Warp device, e.g. cpu or cuda:0 (default: Warp's)")
     p.add_argument("--precision", choices=("float32", "float64"), help="override the scene's precision")
-    p.add_argument(
+    settings = p.add_mutually_exclusive_group()
+    settings.add_argument(
         "--quality",
         choices=tuple(QUALITY_PRESETS),
         help="solver preset (substeps, precision, polar, accumulate64; see docs/tradeoff.md) "
-        "replacing the scene's [simulation] settings; --precision still wins",
+        "replacing the scene's [simulation] settings (and its max_error); --precision still wins",
+    )
+    settings.add_argument(
+        "--max-error",
+        type=number_between(0.0, 1.0),
+        metavar="E",
+        help="error budget: RMS vertex error over the run / object RMS radius, worst object; a pilot "
+        "picks the cheapest substeps, precision and polar that meet it, or exits 2 where the scene "
+        "cannot (default: the scene's max_error)",
     )
     p.add_argument(
         "--threads",
@@ -315,6 +339,31 @@ def _run(args: argparse.Namespace) -> int:
     import warp as wp
 
     device_name = str(wp.get_device(device))
+    talk = not args.quiet
+    bar = ProgressBar()
+
+    budget = args.max_error
+    if budget is None and args.quality is None:
+        budget = scene.simulation.max_error
+    if budget is not None:
+        from .error_budget import choose_settings
+
+        if talk:
+            bar.message(f"max-error {budget:g}: pilot ...")
+        try:
+            scene, report = choose_settings(
+                scene,
+                budget,
+                frames=args.frames,
+                precision=args.precision,
+                device=device,
+                threads=args.threads,
+                key="--max-error" if args.max_error is not None else "simulation.max_error",
+            )
+        finally:
+            bar.clear()
+        if talk:
+            print(report.line(), file=sys.stderr, flush=True)
 
     est = estimate(
         scene,
@@ -343,8 +392,6 @@ def _run(args: argparse.Namespace) -> int:
             )
             return 2
 
-    talk = not args.quiet
-    bar = ProgressBar()
     if talk:
         print(est.line(device_name), file=sys.stderr, flush=True)
     progress = None

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .error_budget import BudgetReport, choose_settings
 from .errors import OutputError, SimulationError
 from .quality import apply_quality
 from .scene import OutputSettings, Scene
@@ -57,6 +58,7 @@ class RunSummary:
         simulate_seconds: inside the solver's substeps [s].
         seconds: the whole run, from build to closed file [s].
         asleep: objects asleep at the end (scenes with ``[sleep]``), else None.
+        budget: what the error budget's pilot picked (a run with ``max_error``), else None.
     """
 
     scene: str
@@ -71,6 +73,7 @@ class RunSummary:
     simulate_seconds: float
     seconds: float
     asleep: int | None = None
+    budget: BudgetReport | None = None
 
     @property
     def vertex_steps(self) -> int:
@@ -137,6 +140,7 @@ def run_scene(
     progress: ProgressCallback | None = None,
     threads: int | None = None,
     quality: str | None = None,
+    max_error: float | None = None,
     output_settings: OutputSettings | None = None,
     events: Callable[[str], None] | None = None,
     observer: Observer | None = None,
@@ -159,9 +163,16 @@ def run_scene(
         quality: a preset of :data:`~shapematch_warp.quality.QUALITY_PRESETS`
             replacing substeps, precision, polar and ``accumulate64`` (an
             explicit ``precision`` still wins); None: the scene's settings.
+        max_error: an error budget in (0, 1) (RMS vertex error over the run /
+            the object's RMS rest radius, worst object): a pilot picks the
+            cheapest substeps, precision and polar that meet it
+            (:func:`~shapematch_warp.error_budget.choose_settings`; an explicit
+            ``precision`` limits the choice to it); default the scene's
+            ``max_error`` where ``quality`` is None.
         output_settings: how the USD is written (start frame, frame step, up
             axis, velocities, normals, layer); default the scene's ``[output]``.
-        events: called with ``"building"`` before the model is built,
+        events: called with ``"pilot"`` before an error budget's pilot,
+            ``"building"`` before the model is built,
             ``"compiling"`` before the solver loads (and if need be compiles)
             its kernels, and ``"simulating"`` before frame 1.
         observer: ``observer(frame, state, model)`` after every frame 0..``frames``
@@ -172,20 +183,23 @@ def run_scene(
 
     Raises:
         SceneError: an invalid scene, or an object the builder rejected.
+        ErrorBudgetError: ``max_error`` is below what the scene reaches.
         OutputError: the output file cannot be created.
         SimulationError: positions became non-finite.
-        ValueError: invalid ``frames``, ``precision``, ``device`` or ``quality``.
+        ValueError: invalid ``frames``, ``precision``, ``device``, ``quality`` or
+            ``max_error``, or both ``quality`` and ``max_error``.
     """
     import warp as wp
 
     start = time.perf_counter()
     if not isinstance(scene, Scene):
         scene = load_scene(scene)
+    if quality is not None and max_error is not None:
+        raise ValueError("quality and max_error exclude each other: give one")
     solver_kwargs = {}
     if quality is not None:
         scene, solver_kwargs = apply_quality(scene, quality)
-    sim = scene.simulation
-    frames = sim.frames if frames is None else frames
+    frames = scene.simulation.frames if frames is None else frames
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
         raise ValueError(f"frames must be an integer >= 0, got {frames!r}")
     out = None
@@ -197,6 +211,16 @@ def run_scene(
     def event(name: str) -> None:
         if events is not None:
             events(name)
+
+    budget = None
+    key = "max_error" if max_error is not None else "simulation.max_error"
+    max_error = max_error if max_error is not None or quality is not None else scene.simulation.max_error
+    if max_error is not None:
+        event("pilot")
+        scene, budget = choose_settings(
+            scene, max_error, frames=frames, precision=precision, device=dev, threads=threads, key=key
+        )
+    sim = scene.simulation
 
     event("building")
     model = scene.build(device=dev, precision=precision)
@@ -275,6 +299,7 @@ def run_scene(
         simulate_seconds=simulate_seconds,
         seconds=time.perf_counter() - start,
         asleep=int(state.sleeping().sum()) if model.sleep is not None else None,
+        budget=budget,
     )
 
 

@@ -53,6 +53,9 @@ class SimulationSettings:
         precision: ``"float32"`` or ``"float64"``.
         polar: polar decomposition method of the solver.
         polar_iterations: iterations of the ``"iterative"`` method.
+        max_error: an error budget in (0, 1), or None: RMS vertex error over the
+            run / the object's RMS rest radius, worst object; where set, a pilot
+            picks substeps, precision and polar (:mod:`shapematch_warp.error_budget`).
     """
 
     fps: float = 60.0
@@ -62,6 +65,7 @@ class SimulationSettings:
     precision: str = "float32"
     polar: str = "svd64"
     polar_iterations: int = 4
+    max_error: float | None = None
 
     @property
     def dt(self) -> float:

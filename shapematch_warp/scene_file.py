@@ -57,7 +57,9 @@ _COLLIDER_KEYS = {
     "mesh": ("mesh", "position", "rotation", "scale", "search"),
 }
 _COLLIDER_COMMON = ("type", "name", "restitution", "friction")
-_SIMULATION_KEYS = ("fps", "substeps", "frames", "gravity", "precision", "polar", "polar_iterations")
+_SIMULATION_KEYS = (
+    "fps", "substeps", "frames", "gravity", "precision", "polar", "polar_iterations", "max_error",
+)  # fmt: skip
 _GROUND_KEYS = ("height", "restitution", "friction", "half_size")
 _OBJECT_KEYS = (
     "name", "mesh", "position", "rotation", "scale", "velocity", "angular_velocity", "mass", "density",
@@ -471,6 +473,12 @@ class _Reader:
 
     def simulation(self, t: _Table) -> SimulationSettings:
         d = SimulationSettings()
+        max_error = None
+        if t.has("max_error"):
+            max_error = t.number("max_error", gt=0.0)
+            if not max_error < 1.0:
+                shown = _show(t.raw("max_error"))
+                t.fail("max_error", f"must be in (0, 1) (a fraction of the object's size), got {shown}")
         return SimulationSettings(
             fps=t.number("fps", d.fps, gt=0.0, unit="1/s"),
             substeps=t.integer("substeps", d.substeps, ge=1),
@@ -479,6 +487,7 @@ class _Reader:
             precision=t.string("precision", d.precision, choices=tuple(PRECISIONS)),
             polar=t.string("polar", d.polar, choices=POLAR_METHODS),
             polar_iterations=t.integer("polar_iterations", d.polar_iterations, ge=1),
+            max_error=max_error,
         )
 
     def ground(self, t: _Table) -> GroundSettings:
