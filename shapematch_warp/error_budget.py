@@ -20,7 +20,8 @@ The estimate comes from a pilot over the first moments of the scene:
    does not saturate;
 2. runs over the window at n0, 2 n0 and 4 n0 substeps with the first
    candidate arithmetic, every other arithmetic at 4 n0, and a pilot
-   reference: float64, svd64, :data:`REFERENCE_FACTOR` x 4 n0 substeps;
+   reference: float64, svd64, n_ref = :data:`REFERENCE_FACTOR` x 4 n0
+   substeps, and the same at n_ref / 2;
 3. each run's error estimate over the whole run: per object and frame against
    the pilot reference inside the window; beyond it, up to frame N, growing
    linearly at the rate it grew inside the window after the object's first
@@ -31,7 +32,11 @@ The estimate comes from a pilot over the first moments of the scene:
    pilot reference are C (n^-p - n_ref^-p): the reference's own error taken
    out, as in Richardson extrapolation), p clamped to [0.5, 2]. The runs at
    n0 are often not yet first order (a contact that the coarse step resolves
-   differently) and only enter the floor test below;
+   differently) and only enter the floor test below. A second reference at
+   half the substeps checks the model where the steps are fine: what their
+   difference has beyond C ((n_ref/2)^-p - n_ref^-p) is error that finer
+   steps do not remove (sliding friction), the residual, added to every
+   estimate;
 5. the pick: of the candidates (substeps 1, 2, 4, ... 64 where alpha does
    not saturate, x float32 or float64 x the iterative rotation (2
    iterations) or svd64), the one of least cost (substeps x the arithmetic's
@@ -163,6 +168,10 @@ class BudgetReport:
         richardson_order: log2(D1 / D2) (not used for the estimate; see the module docstring).
         order: p of the estimate, from the 2 n0 and 4 n0 runs.
         floor: the error floor where the error does not fall with the step, else None.
+        reference_change: the estimated difference over the run between the pilot
+            reference and a run at half its substeps (/ L; NaN where there is a floor).
+        residual: what of ``reference_change`` C n^-p does not explain (at least
+            0), added to every estimate (/ L).
         candidates: every setting considered, cheapest first.
     """
 
@@ -180,6 +189,8 @@ class BudgetReport:
     richardson_order: float
     order: float
     floor: float | None
+    reference_change: float = math.nan
+    residual: float = 0.0
     candidates: list[Candidate] = field(default_factory=list)
 
     def line(self) -> str:
@@ -377,11 +388,22 @@ def choose_settings(
     report.order = _order(est[mid], est[fine], mid, fine, n_ref)
     report.floor = None if falling or est[fine] == 0.0 else est[fine]
     # err(n) = C n^-p; the pilot measured |x_n - x_ref| = C (n^-p - n_ref^-p).
-    c = est[fine] / (fine**-report.order - n_ref**-report.order) if est[fine] > 0 else 0.0
+    p = report.order
+    c = est[fine] / (fine**-p - n_ref**-p) if est[fine] > 0 else 0.0
+    if report.floor is None:
+        # The reference at half its substeps: what C n^-p does not explain of their
+        # difference does not fall with the step, and is added to every estimate.
+        half = n_ref // 2
+        x = simulate(pilot, Knobs(half, "float64", "svd64"), window, device=device, threads=threads).x
+        change = float(_run_estimates(object_errors(x[1:], ref[1:], size, starts), frames, contacts).max())
+        report.reference_change = change
+        report.residual = max(0.0, change - c * (half**-p - n_ref**-p))
+        say(f"  reference {half} against {n_ref}: {change:.3g}, residual {report.residual:.3g}")
 
     def candidates(a: tuple[str, str, int], added: float, per_substep: float) -> list[Candidate]:
         if report.floor is None:
-            return [Candidate(Knobs(n, *a), c * n**-report.order + added, n * per_substep) for n in substeps]
+            extra = added + report.residual
+            return [Candidate(Knobs(n, *a), c * n**-p + extra, n * per_substep) for n in substeps]
         # The error does not fall with the step: only what was measured counts.
         ns = ladder if a == arithmetic[0] else (fine,)
         return [Candidate(Knobs(n, *a), est[n] + added, n * per_substep) for n in ns]
@@ -419,10 +441,11 @@ def _unreachable(r: BudgetReport) -> str:
         )
     best = min(r.candidates, key=lambda c: c.estimate)
     k = best.knobs
+    part = f", {r.residual:.2g} of it not falling with the step" if r.residual > 0.1 * best.estimate else ""
     return (
         f"{r.max_error:g} is below what this scene reaches within {k.substeps} substeps: the most accurate "
-        f"candidate ({k.substeps} substeps, {k.precision}, {k.polar}) is estimated at {best.estimate:.2g}, "
-        f"over {r.max_error:g} / {SAFETY:g} ({pilot})"
+        f"candidate ({k.substeps} substeps, {k.precision}, {k.polar}) is estimated at {best.estimate:.2g}"
+        f"{part}, over {r.max_error:g} / {SAFETY:g} ({pilot})"
     )
 
 

@@ -78,6 +78,7 @@ def test_picks_meet_the_budget_against_an_independent_reference(frictionless):
         # The window is the whole run here: the estimate is a measurement.
         assert 0.7 * achieved <= report.estimate <= 1.4 * achieved
         assert 0.8 <= report.order <= 1.2  # first order without friction
+        assert report.residual < 0.1 * report.estimate  # and the fine steps converge as C n^-p says
         assert report.line().startswith(
             f"max-error {budget:g}: picked {k.substeps} substeps, {k.precision}, {k.polar} (estimated "
         )
