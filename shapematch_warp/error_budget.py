@@ -130,7 +130,17 @@ ORDER_RANGE = (0.5, 2.0)
 
 
 class ErrorBudgetError(SceneError):
-    """The budget is below what the scene reaches: ``"FILE: KEY: message"`` (exit status 2)."""
+    """The budget is below what the scene reaches: ``"FILE: KEY: message"`` (exit status 2).
+
+    Attributes:
+        report: what the pilot measured (:class:`BudgetReport`; its ``knobs``
+            and ``estimate`` are the most accurate candidate's), or None where
+            no pilot ran.
+    """
+
+    def __init__(self, file, key: str | None, message: str, report: BudgetReport | None = None):
+        super().__init__(file, key, message)
+        self.report = report
 
 
 @dataclass(frozen=True)
@@ -418,7 +428,9 @@ def choose_settings(
     report.pilot_seconds = time.perf_counter() - t0
     ok = [k for k in report.candidates if k.estimate * SAFETY <= max_error]
     if not ok:
-        raise ErrorBudgetError(scene.file, key, _unreachable(report))
+        best = min(report.candidates, key=lambda k: k.estimate)
+        report.knobs, report.estimate = best.knobs, best.estimate
+        raise ErrorBudgetError(scene.file, key, _unreachable(report), report)
     # Timings closer than COST_TIE are noise: then the earlier arithmetic, the fewer substeps.
     rank = {a: i for i, a in enumerate(arithmetic)}
     near = [k for k in ok if k.cost <= (1.0 + COST_TIE) * ok[0].cost]
@@ -439,12 +451,11 @@ def _unreachable(r: BudgetReport) -> str:
             f"{r.max_error:g} is below what this scene reaches: its error stops falling with the step "
             f"at about {r.floor:.2g} ({pilot})"
         )
-    best = min(r.candidates, key=lambda c: c.estimate)
-    k = best.knobs
-    part = f", {r.residual:.2g} of it not falling with the step" if r.residual > 0.1 * best.estimate else ""
+    k = r.knobs
+    part = f", {r.residual:.2g} of it not falling with the step" if r.residual > 0.1 * r.estimate else ""
     return (
         f"{r.max_error:g} is below what this scene reaches within {k.substeps} substeps: the most accurate "
-        f"candidate ({k.substeps} substeps, {k.precision}, {k.polar}) is estimated at {best.estimate:.2g}"
+        f"candidate ({k.substeps} substeps, {k.precision}, {k.polar}) is estimated at {r.estimate:.2g}"
         f"{part}, over {r.max_error:g} / {SAFETY:g} ({pilot})"
     )
 

@@ -1,21 +1,23 @@
 """Error budgets measured: what ``--max-error E`` picks and achieves (``python -m tools.error_budget``).
 
-For each scene (``three_shapes`` and the first 96 objects of
-``many_bouncing``, as ``shapematch tradeoff`` cuts it) over ``--frames``
-frames: tradeoff's converged reference (float64, svd64, substeps doubled from
-64 to ``--ref-max``), the production preset, and for each E of ``--budgets``
-the error budget's pick (``shapematch_warp.error_budget.choose_settings``),
-run and measured against that reference. Per row: the pick, its estimate,
-the error achieved (RMS vertex distance / the object's RMS rest radius over
-all frames, worst object), the pilot's wall time (compiling included), the
-run's (the median frame x frames, one thread) and the run's cost relative
-to the production preset's. A refused budget (exit status 2 on the command
-line) shows the refusal instead of a pick.
+For each scene (``three_shapes``, and the first 96 objects of
+``many_bouncing`` as ``shapematch tradeoff`` cuts it, with its ground
+friction and without) over ``--frames`` frames: tradeoff's converged
+reference (float64, svd64, substeps doubled from 64 to ``--ref-max``), the
+production preset, and for each E of ``--budgets`` the error budget's pick
+(``shapematch_warp.error_budget.choose_settings``), run and measured against
+that reference. Per row: the pick, its estimate, the error achieved (RMS
+vertex distance / the object's RMS rest radius over all frames, worst
+object), the pilot's wall time (compiling included), the run's (the median
+frame x frames, one thread) and the run's cost relative to the production
+preset's. A refused budget (exit status 2 on the command line) shows why,
+and the most accurate candidate's estimate.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass
@@ -25,14 +27,16 @@ import numpy as np
 import warp as wp
 
 from shapematch_warp import tradeoff
-from shapematch_warp.args import int_at_least, number_between
+from shapematch_warp.args import int_at_least, number_at_least, number_between
 from shapematch_warp.bench import provenance
 from shapematch_warp.error_budget import ErrorBudgetError, choose_settings
 from shapematch_warp.quality import QUALITY_PRESETS
 from shapematch_warp.scene_file import load_scene
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
-DEFAULT_SCENES = ("three_shapes.toml", "many_bouncing.toml")
+# (scene, ground friction or None for the scene's): many_bouncing also without
+# friction, where its error converges in h (docs/tradeoff.md).
+DEFAULT_CASES = (("three_shapes.toml", None), ("many_bouncing.toml", None), ("many_bouncing.toml", 0.0))
 DEFAULT_BUDGETS = (0.05, 0.02, 0.01)
 
 
@@ -81,8 +85,13 @@ class Row:
     cost: float = math.nan
 
 
-def measure(path: Path, frames: int, budgets, ref_max: int, objects: int, log) -> list[Row]:
-    """The rows of one scene: the production preset, then one per budget."""
+def measure(
+    path: Path, friction: float | None, frames: int, budgets, ref_max: int, objects: int, log
+) -> list[Row]:
+    """The rows of one scene: the production preset, then one per budget.
+
+    ``friction`` replaces the ground's friction coefficient (None: the scene's).
+    """
     full = load_scene(path)
     scene = tradeoff.subset_scene(full, objects)
     name = (
@@ -90,6 +99,9 @@ def measure(path: Path, frames: int, budgets, ref_max: int, objects: int, log) -
         if len(scene.objects) == len(full.objects)
         else f"{path.stem} ({len(scene.objects)} objects)"
     )
+    if friction is not None and scene.ground is not None:
+        scene = dataclasses.replace(scene, ground=dataclasses.replace(scene.ground, friction=friction))
+        name = f"{name}, friction {friction:g}"
     log(f"{name}: {len(scene.objects)} objects, {scene.vertex_count} vertices, {frames} frames")
     ref = tradeoff.reference_run(scene, frames, start=64, max_substeps=ref_max, log=log)
     p = QUALITY_PRESETS["production"]
@@ -104,7 +116,14 @@ def measure(path: Path, frames: int, budgets, ref_max: int, objects: int, log) -
         try:
             _, report = choose_settings(scene, budget, frames=frames)
         except ErrorBudgetError as exc:
-            rows.append(Row(name, budget, f"refused: {exc.message}", ref))
+            r = exc.report
+            why = (
+                "its error stops falling with the step" if r.floor is not None else f"best {_label(r.knobs)}"
+            )
+            refused = Row(
+                name, budget, f"refused (exit 2): {why}", ref, estimate=r.estimate, pilot=r.pilot_seconds
+            )
+            rows.append(refused)
             log(f"  {budget:g}: refused: {exc.message}")
             continue
         achieved, seconds = _run(scene, report.knobs, frames, ref.x)
@@ -163,7 +182,18 @@ def references(rows: list[Row]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Measures the budgets and prints the table (with ``--markdown``, a BENCHMARKS.md section)."""
     p = argparse.ArgumentParser(prog="python -m tools.error_budget", description=__doc__.split("\n")[0])
-    p.add_argument("scenes", nargs="*", metavar="SCENE.toml", help="default: three_shapes and many_bouncing")
+    p.add_argument(
+        "scenes",
+        nargs="*",
+        metavar="SCENE.toml",
+        help="default: three_shapes, many_bouncing, and many_bouncing with ground friction 0",
+    )
+    p.add_argument(
+        "--friction",
+        type=number_at_least(0.0),
+        default=None,
+        help="replace the named scenes' ground friction",
+    )
     p.add_argument("--frames", type=int_at_least(1), default=tradeoff.DEFAULT_FRAMES, help="frames per run")
     p.add_argument(
         "--budgets", type=_budgets, default=list(DEFAULT_BUDGETS), help="E values, comma separated"
@@ -189,9 +219,11 @@ def main(argv: list[str] | None = None) -> int:
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    paths = [Path(s) for s in args.scenes] or [SCENES / s for s in DEFAULT_SCENES]
+    cases = [(Path(s), args.friction) for s in args.scenes] or [(SCENES / s, f) for s, f in DEFAULT_CASES]
     rows = [
-        r for path in paths for r in measure(path, args.frames, args.budgets, args.ref_max, args.objects, log)
+        r
+        for path, friction in cases
+        for r in measure(path, friction, args.frames, args.budgets, args.ref_max, args.objects, log)
     ]
     if args.markdown:
         command = " ".join(
