@@ -11,7 +11,7 @@ vertex distance / the object's RMS rest radius over all frames, worst
 object), the pilot's wall time (compiling included), the run's (the median
 frame x frames, one thread) and the run's cost relative to the production
 preset's. A refused budget (exit status 2 on the command line) shows why,
-and the most accurate candidate's estimate.
+and the same figures for the most accurate candidate the pilot considered.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import warp as wp
 from shapematch_warp import tradeoff
 from shapematch_warp.args import int_at_least, number_at_least, number_between
 from shapematch_warp.bench import provenance
-from shapematch_warp.error_budget import ErrorBudgetError, choose_settings
+from shapematch_warp.error_budget import SUBSTEP_LADDER, ErrorBudgetError, choose_settings
 from shapematch_warp.quality import QUALITY_PRESETS
 from shapematch_warp.scene_file import load_scene
 
@@ -116,15 +116,24 @@ def measure(
         try:
             _, report = choose_settings(scene, budget, frames=frames)
         except ErrorBudgetError as exc:
+            # What the refusal gave up: the most accurate candidate, run and measured all the same.
             r = exc.report
-            why = (
-                "its error stops falling with the step" if r.floor is not None else f"best {_label(r.knobs)}"
+            why = "error floor" if r.floor is not None else f"not within {SUBSTEP_LADDER[-1]} substeps"
+            achieved, seconds = _run(scene, r.knobs, frames, ref.x)
+            rows.append(
+                Row(
+                    name,
+                    budget,
+                    f"refused (exit 2, {why}); most accurate: {_label(r.knobs)}",
+                    ref,
+                    estimate=r.estimate,
+                    achieved=achieved,
+                    pilot=r.pilot_seconds,
+                    run=seconds,
+                    cost=seconds / prod_seconds,
+                )
             )
-            refused = Row(
-                name, budget, f"refused (exit 2): {why}", ref, estimate=r.estimate, pilot=r.pilot_seconds
-            )
-            rows.append(refused)
-            log(f"  {budget:g}: refused: {exc.message}")
+            log(f"  {budget:g}: refused: {exc.message}; {_label(r.knobs)} achieves {achieved:.3g}")
             continue
         achieved, seconds = _run(scene, report.knobs, frames, ref.x)
         rows.append(
@@ -234,8 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.markdown:
         print(
             f"\n{args.frames} frames per run. *estimated*: the pick's error estimate from the pilot "
-            "(`shapematch_warp/error_budget.py`); *achieved*: RMS vertex distance from the reference over "
-            "all frames / the object's RMS rest radius, worst object; *pilot*: its wall time, compiling "
+            "(`shapematch_warp/error_budget.py`; of a refused budget, the most accurate candidate's); "
+            "*achieved*: RMS vertex distance from the reference over all frames / the object's RMS rest "
+            "radius, worst object; *pilot*: its wall time, compiling "
             "included; *run*: the median frame x frames, one thread; *cost*: run / the production "
             "preset's run.\n"
         )
