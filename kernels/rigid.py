@@ -17,8 +17,8 @@ from .types import types_for
 def rigid_funcs(scalar):
     """Returns ``(add_moments, centre_motion, inertia_inv)`` in ``scalar`` precision.
 
-    - ``add_moments(m, d, v, mv, mdv, mdd) -> (mv, mdv, mdd)``: one vertex's
-      Σ m v, Σ m d × v and Σ m d dᵀ added;
+    - ``add_moments(m, md, d, v, mv, mdv, mdd) -> (mv, mdv, mdd)``: one vertex's
+      Σ m v, Σ m d × v and Σ m d dᵀ added, from its mass m, md = m d and d;
     - ``centre_motion(m, md, mv, mdv) -> (e, V, L)``: the centre of mass as an
       offset e from r, its velocity V and the angular momentum L about it;
     - ``inertia_inv(m, e, mdd) -> I⁻¹``: the inverse inertia about the centre
@@ -29,8 +29,8 @@ def rigid_funcs(scalar):
     vec3, mat33 = t.vec3, t.mat33
 
     @wp.func
-    def add_moments(m: scalar, d: vec3, v: vec3, mv: vec3, mdv: vec3, mdd: mat33):
-        return mv + m * v, mdv + m * wp.cross(d, v), mdd + m * wp.outer(d, d)
+    def add_moments(m: scalar, md: vec3, d: vec3, v: vec3, mv: vec3, mdv: vec3, mdd: mat33):
+        return mv + m * v, mdv + wp.cross(md, v), mdd + wp.outer(md, d)
 
     @wp.func
     def centre_motion(m: scalar, md: vec3, mv: vec3, mdv: vec3):

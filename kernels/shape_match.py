@@ -34,7 +34,7 @@ from .goal_map import goal_map_funcs
 from .quadratic import quadratic_funcs
 from .rigid import rigid_funcs
 from .static_contact import NO_BOUNCE, advance_func, collider_struct, static_response_func
-from .types import MODEL_QUADRATIC, compute_scalar, types_for
+from .types import MODEL_QUADRATIC, compute_scalar, cpu_module_options, types_for
 
 if TYPE_CHECKING:
     from ..model import Contacts, Model, State
@@ -45,6 +45,11 @@ if TYPE_CHECKING:
 # vertex is farther from it than this many RMS radii of the object's first
 # group, so the stored offsets stay of the object's size.
 REBASE_DISTANCE = 4.0
+
+# A vertex predicted this far above the ground [m per m of height], or closer,
+# takes its object's rigid motion into its bounce speed (one that lands lower
+# touches; the margin covers the prediction's rounding).
+BOUNCE_MARGIN = 1.0e-3
 
 
 @dataclass(frozen=True)
@@ -72,6 +77,9 @@ class StepFeatures:
             per-vertex goals (tests and tools).
         project: the kernel is a projection of a collision substep
             (``kernels/project.py``) instead of Müller's substep.
+        reassociate: compile the CPU code at -O3 and let clang reassociate
+            floating-point sums (:func:`~.types.cpu_module_options`), so that
+            it can vectorise the vertex loops' reductions.
     """
 
     linear: bool = True
@@ -89,6 +97,7 @@ class StepFeatures:
     accumulate64: bool = True
     diagnostics: bool = False
     project: bool = False
+    reassociate: bool = True
 
 
 # The on/off features of a step kernel variant.
@@ -227,16 +236,17 @@ def group_funcs(storage, features: StepFeatures):
             q = rest_offset(i, qc, Sp, vertex_rest)
             mi = scalar(vertex_mass[i])
             di = vec3(x[i]) - r
+            md = mi * di
             if wp.static(bounces):
                 if moments:
-                    mv, mdv, mdd = add_moments(mi, di, vec3(v[i]), mv, mdv, mdd)
+                    mv, mdv, mdd = add_moments(mi, md, di, vec3(v[i]), mv, mdv, mdd)
                     if wp.static(f.pins):
                         bm += mi
-                        bmd += mi * di
+                        bmd += md
             if wp.static(f.pins):
                 if vertex_pinned[i] != wp.uint8(0):
                     mi = mi * pin_weight
-            md = mi * di
+                    md = mi * di
             sum_m += mi
             sum_mq += mi * q
             sum_md += md
@@ -327,8 +337,9 @@ def vertex_funcs(storage, features: StepFeatures):
             mi = scalar(vertex_mass[i])
             di = vec3(x[i]) - r
             m += mi
-            md += mi * di
-            mv, mdv, mdd = add_moments(mi, di, vec3(v[i]), mv, mdv, mdd)
+            mdi = mi * di
+            md += mdi
+            mv, mdv, mdd = add_moments(mi, mdi, di, vec3(v[i]), mv, mdv, mdd)
         return r, m, md, mv, mdv, mdd
 
     @wp.func
@@ -384,13 +395,22 @@ def vertex_funcs(storage, features: StepFeatures):
                 )  # fmt: skip
                 static_held[i] = held
         else:
+            vi = keep * vec3(v[i]) + ah * d + hg
             bounce = bounce_speed
             if wp.static(bounces):
-                bounce = bounce_speed_at(xi, c_rigid, V_rigid, W_rigid, keep, bounce_speed)
+                # The bounce speed matters only where the vertex reaches a surface; with
+                # the ground alone, only for a vertex within BOUNCE_MARGIN of it.
+                near = True
+                if wp.static(not f.colliders):
+                    zw = xi[2] + h * vi[2]
+                    if wp.static(local):
+                        zw = zw + org[2]
+                    near = zw - ground_height < scalar(BOUNCE_MARGIN) * (scalar(1.0) + wp.abs(zw))
+                if near:
+                    bounce = bounce_speed_at(xi, c_rigid, V_rigid, W_rigid, keep, bounce_speed)
             xn, vi, _held, _bounced = advance(
-                xi, keep * vec3(v[i]) + ah * d + hg, h, org, ground_height, ground_restitution,
-                ground_friction, colliders, bounce,
-            )  # fmt: skip
+                xi, vi, h, org, ground_height, ground_restitution, ground_friction, colliders, bounce
+            )
         store(x, i, xn, org, ground_height)
         v[i] = st.vec3(vi)
         return xn
@@ -556,7 +576,7 @@ def step_kernel(storage, features: StepFeatures):
     rebase = rebase_func(scalar)
     bounces = (not f.project) and (f.ground or f.colliders)
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", module_options=cpu_module_options(f.reassociate))
     def shape_match_step(
         # Model:
         object_vertex_start: wp.array(dtype=wp.int32),

@@ -65,6 +65,24 @@ def compute_scalar(storage, accumulate64: bool):
     return wp.float64 if accumulate64 else storage
 
 
+# The flags Warp passes to clang's cc1 for a CPU module that may reassociate
+# floating-point arithmetic: sums in any order (vectorised reductions), zeros of
+# either sign. NaN and inf still propagate (no finite-math assumption).
+REASSOCIATE_FLAGS = "-mreassociate -fno-signed-zeros"
+
+
+def cpu_module_options(reassociate: bool) -> dict | None:
+    """Warp ``module_options`` of a kernel: -O3 with :data:`REASSOCIATE_FLAGS` on the CPU, or None.
+
+    The flags extend ``wp.config.cpu_compiler_flags`` (the host CPU's features
+    and Warp's inlining thresholds); CUDA modules ignore them.
+    """
+    if not reassociate:
+        return None
+    base = wp.config.cpu_compiler_flags if wp.config.cpu_compiler_flags is not None else "-march=native"
+    return {"optimization_level": 3, "cpu_compiler_flags": f"{base} {REASSOCIATE_FLAGS}".strip()}
+
+
 def restricted(features, *names: str):
     """``features`` (a frozen dataclass) with every field but ``names`` at its default.
 

@@ -215,6 +215,9 @@ class Solver:
         accumulate64: for float32 models, do the arithmetic of a substep in
             float64 and store float32 (default; a resting float32 object
             drifts otherwise). False is pure float32.
+        reassociate: compile the step kernel so that floating-point sums may
+            be reordered (``StepFeatures.reassociate``; default). False keeps
+            the source's order of every operation.
     """
 
     def __init__(
@@ -227,6 +230,7 @@ class Solver:
         threads: int | None = None,
         diagnostics: bool = False,
         accumulate64: bool = True,
+        reassociate: bool = True,
     ):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"substep length must be > 0 [s], got {dt}")
@@ -252,6 +256,7 @@ class Solver:
             polar=polar,
             polar_iterations=int(polar_iterations) if polar == "iterative" else 0,
             diagnostics=diagnostics,
+            reassociate=bool(reassociate),
         )
         self.colliding = model.collisions is not None
         self.iterations = model.collisions.iterations if self.colliding else 1

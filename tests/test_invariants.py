@@ -759,3 +759,35 @@ def test_float32_positions_are_offsets_from_a_moving_float64_origin():
     err = np.abs(runs["float32"] - runs["float64"]).max()
     # 2 s of float32 offsets (ulp 6e-8 m at 0.5 m) against ulp 1e-3 m of world coordinates.
     assert err < 1e-4, err
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_non_finite_positions_still_show_with_reassociated_sums(precision):
+    """The step kernel compiled with reassociation (the default) keeps NaN and inf visible.
+
+    One vertex of the first object is set to NaN, one of the second to inf;
+    after a substep (ground and gravity on, so the bounce path is compiled
+    in) each of those objects has non-finite positions, which is what
+    ``run_scene``'s divergence check reads, and the third object is untouched
+    by them.
+    """
+    mesh = make_primitive("icosphere", radius=0.5, subdivisions=1)
+    b = ModelBuilder()
+    b.set_ground(0.0, 0.4, 0.5)
+    for k in range(3):
+        b.add_object(mesh.vertices, mesh.faces, Material("linear", stiffness=1e4, beta=0.5),
+                     position=(2.0 * k, 0.0, 1.0))  # fmt: skip
+    model = b.finalize("cpu", precision)
+    state = model.state()
+    x = state.x.numpy()
+    starts = model.host_object_vertex_start
+    x[starts[0] + 3] = np.nan
+    x[starts[1] + 5, 2] = np.inf
+    state.x.assign(x)
+    solver = Solver(model, DT / 8, polar="iterative", polar_iterations=2, threads=1)
+    assert solver.features.reassociate
+    solver.advance(state, 1)
+    finite = np.isfinite(state.positions()).all(axis=1)
+    assert not finite[starts[0] : starts[1]].all()
+    assert not finite[starts[1] : starts[2]].all()
+    assert finite[starts[2] : starts[3]].all()
