@@ -11,7 +11,9 @@ measured in one process against two baselines run alternately with it
   substep must touch (the memory floor), sharded over the same threads.
 
 A row's throughput is the best of several repetitions of one frame
-(``substeps`` substeps), in vertex-steps/s.
+(``substeps`` substeps), in vertex-steps/s. The solver runs the production
+preset's settings unless ``--substeps``, ``--polar``, ``--polar-iterations``
+or ``--no-reassociate`` say otherwise.
 
 ``--features`` measures instead what compiling out unused features is worth:
 the same feature-free objects (no ground, colliders, pins, clusters,
@@ -43,8 +45,13 @@ from .args import device, int_at_least
 from .builder import Clusters, Material, ModelBuilder
 from .kernels.stream import stream_kernel
 from .meshes import make_primitive
+from .quality import QUALITY_PRESETS
 from .rest_shape import quad_coords
 from .solver import Solver
+
+# The solver settings measured by default: the production preset's (float32
+# storage, float64 arithmetic, 2 iterations of the iterative rotation, 8 substeps).
+PRODUCTION = QUALITY_PRESETS["production"]
 
 
 @dataclass
@@ -171,12 +178,12 @@ def _best_rate(fn, vertex_steps: int, repeats: int) -> float:
     return vertex_steps / best
 
 
-def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str, threads: int | None) -> Row:
-    """Fills ``row``'s throughputs, the solver and its baselines alternately."""
+def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, settings: dict) -> Row:
+    """Fills ``row``: the solver (``settings``: Solver keywords), then its baselines, alternately."""
     subdiv = {42: 1, 162: 2, 642: 3}[row.vertices_per_object]
     model = build_icospheres(row.objects, subdiv, row.model, clusters=row.clusters)
     dt = 1.0 / (60 * substeps)
-    solver = Solver(model, dt, polar=polar, threads=threads)
+    solver = Solver(model, dt, **settings)
     state, contacts = model.state(), model.contacts()
     stream = stream_kernel(model.scalar)
     starts = model.host_object_vertex_start
@@ -230,9 +237,7 @@ def measure(row: Row, substeps: int, repeats: int, with_numpy: bool, polar: str,
     return row
 
 
-def _alternate(
-    models, substeps: int, repeats: int, polar: str, threads: int | None, check=None
-) -> list[float]:
+def _alternate(models, substeps: int, repeats: int, settings: dict, check=None) -> list[float]:
     """Best throughput of each model's Solver [vertex-steps/s], measured in turns under the same load.
 
     ``check``, if given, is called with the Solvers before anything is measured.
@@ -240,7 +245,7 @@ def _alternate(
     dt = 1.0 / (60 * substeps)
     runs = []
     for model in models:
-        solver = Solver(model, dt, polar=polar, threads=threads)
+        solver = Solver(model, dt, **settings)
         state, contacts = model.state(), model.contacts()
         solver.advance(state, substeps, contacts)  # capture the graph and warm up
         runs.append((solver, state, contacts, model))
@@ -293,9 +298,7 @@ def with_inert_features(model):
     )
 
 
-def measure_features(
-    row: FeatureRow, substeps: int, repeats: int, polar: str, threads: int | None
-) -> FeatureRow:
+def measure_features(row: FeatureRow, substeps: int, repeats: int, settings: dict) -> FeatureRow:
     """Fills ``row``: the Solver's own variant, all features, all plus collisions; measured alternately."""
     subdiv = {42: 1, 162: 2, 642: 3}[row.vertices_per_object]
 
@@ -314,9 +317,7 @@ def measure_features(
         assert f1.ground and f1.colliders and f1.pins and f1.clusters and f1.plasticity and not f1.collisions
         assert f2.collisions
 
-    row.bare, row.all_features, row.with_collisions = _alternate(
-        models, substeps, repeats, polar, threads, check
-    )
+    row.bare, row.all_features, row.with_collisions = _alternate(models, substeps, repeats, settings, check)
     return row
 
 
@@ -332,12 +333,12 @@ class FitRow:
     mueller2005: float = math.nan
 
 
-def measure_fits(row: FitRow, substeps: int, repeats: int, polar: str, threads: int | None) -> FitRow:
+def measure_fits(row: FitRow, substeps: int, repeats: int, settings: dict) -> FitRow:
     """Fills ``row``: the conservative and the mueller2005 fit, measured alternately."""
     subdiv = {42: 1, 162: 2, 642: 3}[row.vertices_per_object]
     fits = ("conservative", "mueller2005")
     models = [build_icospheres(row.objects, subdiv, row.model, fit=f) for f in fits]
-    row.conservative, row.mueller2005 = _alternate(models, substeps, repeats, polar, threads)
+    row.conservative, row.mueller2005 = _alternate(models, substeps, repeats, settings)
     return row
 
 
@@ -433,11 +434,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--objects", type=int_at_least(1), default=None, help="override the object count of every row"
     )
-    p.add_argument("--substeps", type=int_at_least(1), default=8, help="substeps per measured frame")
+    p.add_argument(
+        "--substeps", type=int_at_least(1), default=PRODUCTION["substeps"],
+        help="substeps per measured frame (default: the production preset's)",
+    )  # fmt: skip
     p.add_argument(
         "--repeats", type=int_at_least(1), default=5, help="repetitions per measurement (best is kept)"
     )
-    p.add_argument("--polar", default="svd64", choices=["svd", "svd64", "iterative"])
+    p.add_argument(
+        "--polar", default=PRODUCTION["polar"], choices=["svd", "svd64", "iterative"],
+        help="polar decomposition (default: the production preset's)",
+    )  # fmt: skip
+    p.add_argument(
+        "--polar-iterations", type=int_at_least(1), default=PRODUCTION["polar_iterations"],
+        help="iterations of --polar iterative (default: the production preset's)",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-reassociate", action="store_true",
+        help="compile the step kernel without reassociated sums (Solver(reassociate=False))",
+    )  # fmt: skip
     p.add_argument("--threads", type=int_at_least(1), default=None, help="CPU shards (default: CPU count)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy baseline (slow)")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
@@ -464,6 +479,13 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     if args.device is not None:
         wp.set_device(args.device)
+    settings = {
+        "polar": args.polar,
+        "polar_iterations": args.polar_iterations,
+        "threads": args.threads,
+        "accumulate64": PRODUCTION["accumulate64"],
+        "reassociate": not args.no_reassociate,
+    }
     big, small = (1000, 10000) if not args.quick else (20, 50)
     if args.objects is not None:
         big = small = args.objects
@@ -474,9 +496,9 @@ def main(argv: list[str] | None = None) -> int:
         ]
         if args.only:
             fit_rows = [r for r in fit_rows if args.only in r.name]
-        print(f"device {wp.get_device()}, polar {args.polar}, {args.substeps} substeps", file=sys.stderr)
+        print(_settings_line(args), file=sys.stderr)
         for r in fit_rows:
-            measure_fits(r, args.substeps, args.repeats, args.polar, args.threads)
+            measure_fits(r, args.substeps, args.repeats, settings)
             print(
                 f"  {r.name}: {r.objects} x {r.vertices_per_object} {r.model}: "
                 f"{r.conservative / 1e6:.1f} M/s conservative, {r.mueller2005 / 1e6:.1f} M/s mueller2005",
@@ -490,9 +512,9 @@ def main(argv: list[str] | None = None) -> int:
         ]
         if args.only:
             frows = [r for r in frows if args.only in r.name]
-        print(f"device {wp.get_device()}, polar {args.polar}, {args.substeps} substeps", file=sys.stderr)
+        print(_settings_line(args), file=sys.stderr)
         for r in frows:
-            measure_features(r, args.substeps, args.repeats, args.polar, args.threads)
+            measure_features(r, args.substeps, args.repeats, settings)
             print(
                 f"  {r.name}: {r.objects} x {r.vertices_per_object} {r.model}: {r.bare / 1e6:.1f} M/s "
                 f"bare, {r.all_features / 1e6:.1f} M/s all features, "
@@ -508,19 +530,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.only:
         rows = [r for r in rows if args.only in r.name]
-    print(
-        f"device {wp.get_device()}, polar {args.polar}, {args.substeps} substeps per frame, "
-        f"threads {args.threads or 'auto'}",
-        file=sys.stderr,
-    )
+    print(_settings_line(args), file=sys.stderr)
     for r in rows:
-        measure(r, args.substeps, args.repeats, not args.no_numpy, args.polar, args.threads)
+        measure(r, args.substeps, args.repeats, not args.no_numpy, settings)
         print(
             f"  {r.name}: {r.objects} x {r.vertices_per_object} {r.model}: {r.solver / 1e6:.1f} M/s",
             file=sys.stderr,
         )
     _print(args, "Throughput", format_table(rows), argv)
     return 0
+
+
+def _settings_line(args: argparse.Namespace) -> str:
+    polar = args.polar + (f" x {args.polar_iterations}" if args.polar == "iterative" else "")
+    return (
+        f"device {wp.get_device()}, polar {polar}, {args.substeps} substeps per frame, threads "
+        f"{args.threads or 'auto'}, reassociate {'off' if args.no_reassociate else 'on'}"
+    )
 
 
 def _print(args: argparse.Namespace, title: str, table: str, argv: list[str]) -> None:
