@@ -46,9 +46,10 @@ if TYPE_CHECKING:
 # group, so the stored offsets stay of the object's size.
 REBASE_DISTANCE = 4.0
 
-# A vertex predicted this far above the ground [m per m of height], or closer,
-# takes its object's rigid motion into its bounce speed (one that lands lower
-# touches; the margin covers the prediction's rounding).
+# In Müller's substep with the ground and no colliders, a vertex predicted this
+# far above the ground [m per m of height], or closer, takes the ground's
+# response with its object's rigid motion in its bounce speed; one farther up
+# cannot touch it this substep (the margin covers the prediction's rounding).
 BOUNCE_MARGIN = 1.0e-3
 
 
@@ -396,21 +397,23 @@ def vertex_funcs(storage, features: StepFeatures):
                 static_held[i] = held
         else:
             vi = keep * vec3(v[i]) + ah * d + hg
-            bounce = bounce_speed
-            if wp.static(bounces):
-                # The bounce speed matters only where the vertex reaches a surface; with
-                # the ground alone, only for a vertex within BOUNCE_MARGIN of it.
-                near = True
-                if wp.static(not f.colliders):
-                    zw = xi[2] + h * vi[2]
-                    if wp.static(local):
-                        zw = zw + org[2]
-                    near = zw - ground_height < scalar(BOUNCE_MARGIN) * (scalar(1.0) + wp.abs(zw))
-                if near:
+            near = True
+            if wp.static(f.ground and not f.colliders):
+                # Only a vertex predicted within BOUNCE_MARGIN of the ground can touch it
+                # and needs its bounce speed and the ground's response.
+                zw = xi[2] + h * vi[2]
+                if wp.static(local):
+                    zw = zw + org[2]
+                near = zw - ground_height < scalar(BOUNCE_MARGIN) * (scalar(1.0) + wp.abs(zw))
+            if near:
+                bounce = bounce_speed
+                if wp.static(bounces):
                     bounce = bounce_speed_at(xi, c_rigid, V_rigid, W_rigid, keep, bounce_speed)
-            xn, vi, _held, _bounced = advance(
-                xi, vi, h, org, ground_height, ground_restitution, ground_friction, colliders, bounce
-            )
+                xn, vi, _held, _bounced = advance(
+                    xi, vi, h, org, ground_height, ground_restitution, ground_friction, colliders, bounce
+                )
+            else:
+                xn = xi + h * vi
         store(x, i, xn, org, ground_height)
         v[i] = st.vec3(vi)
         return xn
