@@ -166,7 +166,7 @@ def table(rows: list[Row]) -> str:
     for r in rows:
         budget = "-" if r.budget is None else f"{r.budget:g}"
         lines.append(
-            f"| {r.scene} | {budget} | {r.picked} | {_g(r.estimate)} | {_g(r.achieved)} "
+            f"| {r.scene} | {budget} | {r.picked} | {_g(r.estimate, 3)} | {_g(r.achieved, 3)} "
             f"| {_g(r.pilot)} | {_g(r.run)} | {_g(r.cost)} |"
         )
     return "\n".join(lines)
