@@ -2,9 +2,9 @@
 
 One small quadratic ball dropped onto the ground, 24 frames: the pilot's
 window covers the whole run, so the estimate is a measurement and the
-achieved error can be checked against it. Two arithmetic candidates only
-(kernel variants other tests compile too), and the reference is 4 times
-finer than the pilot's own.
+achieved error can be checked against it. float32 and float64 with svd64
+(kernel variants other tests compile too) and, through the command line,
+the iterative rotation; the reference is 4 times finer than the pilot's own.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from shapematch_warp.run import run_scene
 from shapematch_warp.scene_file import parse_scene
 
 FRAMES = 24
-ARITHMETIC = (("float32", "iterative", 2), ("float64", "svd64", 4))
+ARITHMETIC = (("float32", "svd64", 4), ("float64", "svd64", 4))
 
 
 def _scene_text(friction: float = 0.0, budget: float | None = None) -> str:
@@ -100,9 +100,9 @@ def test_friction_floor_is_refused():
 def test_run_scene_max_error(frictionless):
     """run_scene(max_error=...) runs the pick, of the precision asked for; quality excludes it."""
     scene, _ = frictionless
-    summary = run_scene(scene, write=False, max_error=0.05, precision="float64", threads=1)
-    assert summary.budget is not None and summary.budget.knobs.precision == "float64"
-    assert summary.substeps == summary.budget.knobs.substeps and summary.precision == "float64"
+    summary = run_scene(scene, write=False, max_error=0.05, precision="float32", threads=1)
+    assert summary.budget is not None and summary.budget.knobs.precision == "float32"
+    assert summary.substeps == summary.budget.knobs.substeps and summary.precision == "float32"
     with pytest.raises(ValueError, match="exclude each other"):
         run_scene(scene, write=False, max_error=0.05, quality="preview")
 
@@ -111,10 +111,10 @@ def test_cli_picks_prints_and_runs(tmp_path, capsys):
     """``[simulation] max_error`` in the file: one line with the pick and the estimate, then the run."""
     path, out = tmp_path / "drop.toml", tmp_path / "drop.usd"
     path.write_text(_scene_text(budget=0.05))
-    assert cli_main(["run", str(path), "-o", str(out), "--precision", "float64"]) == 0
+    assert cli_main(["run", str(path), "-o", str(out), "--precision", "float32"]) == 0
     err = capsys.readouterr().err
     line = next(s for s in err.splitlines() if s.startswith("max-error"))
-    assert line.startswith("max-error 0.05: picked ") and ", float64, " in line and "(estimated 0.0" in line
+    assert line.startswith("max-error 0.05: picked ") and ", float32, " in line and "(estimated 0.0" in line
     assert out.exists()
 
 
