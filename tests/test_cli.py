@@ -282,14 +282,14 @@ def test_version(tmp_path):
 
 def test_subprocess_run_off_a_terminal(tmp_path, scene_file):
     """No CUDA-driver warning, the estimate first, progress lines as it goes, errors only with --quiet."""
-    args = ["--frames", "400", "--progress-interval", "0.05", "--device", "cpu"]
+    args = ["--frames", "400", "--progress-interval", "0.005", "--device", "cpu"]
     proc = _run_module("run", scene_file.name, *args, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "CUDA" not in proc.stderr and "Warp" not in proc.stderr
     lines = proc.stderr.splitlines()
     assert lines[0].startswith("1 objects, 26 vertices, 401 frames: ~")
     progress = [line for line in lines if line.startswith("progress: ")]
-    assert len(progress) >= 2, proc.stderr  # one every 0.05 s and one for the last frame
+    assert len(progress) >= 2, proc.stderr  # one every 0.005 s and one for the last frame
     assert progress[-1].startswith("progress: 400/400 frames (100%), ")
     assert all(line.startswith(("progress: ", "compiling kernels ... ")) for line in lines[1:]), lines
     quiet = _run_module("run", scene_file.name, "--frames", "2", "--quiet", cwd=tmp_path)
