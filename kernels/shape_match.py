@@ -79,8 +79,7 @@ class StepFeatures:
         project: the kernel is a projection of a collision substep
             (``kernels/project.py``) instead of Müller's substep.
         reassociate: compile the CPU code at -O3 and let clang reassociate
-            floating-point sums (:func:`~.types.cpu_module_options`), so that
-            it can vectorise the vertex loops' reductions.
+            floating-point sums (:func:`~.types.cpu_module_options`).
     """
 
     linear: bool = True
@@ -98,7 +97,7 @@ class StepFeatures:
     accumulate64: bool = True
     diagnostics: bool = False
     project: bool = False
-    reassociate: bool = True
+    reassociate: bool = False
 
 
 # The on/off features of a step kernel variant.

@@ -13,7 +13,7 @@ measured in one process against two baselines run alternately with it
 A row's throughput is the best of several repetitions of one frame
 (``substeps`` substeps), in vertex-steps/s. The solver runs the production
 preset's settings unless ``--substeps``, ``--polar``, ``--polar-iterations``
-or ``--no-reassociate`` say otherwise.
+or ``--reassociate`` say otherwise.
 
 ``--features`` measures instead what compiling out unused features is worth:
 the same feature-free objects (no ground, colliders, pins, clusters,
@@ -450,8 +450,8 @@ def main(argv: list[str] | None = None) -> int:
         help="iterations of --polar iterative (default: the production preset's)",
     )  # fmt: skip
     p.add_argument(
-        "--no-reassociate", action="store_true",
-        help="compile the step kernel without reassociated sums (Solver(reassociate=False))",
+        "--reassociate", action="store_true",
+        help="compile the step kernel at -O3 with reassociated sums (Solver(reassociate=True))",
     )  # fmt: skip
     p.add_argument("--threads", type=int_at_least(1), default=None, help="CPU shards (default: CPU count)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy baseline (slow)")
@@ -484,7 +484,7 @@ def main(argv: list[str] | None = None) -> int:
         "polar_iterations": args.polar_iterations,
         "threads": args.threads,
         "accumulate64": PRODUCTION["accumulate64"],
-        "reassociate": not args.no_reassociate,
+        "reassociate": args.reassociate,
     }
     big, small = (1000, 10000) if not args.quick else (20, 50)
     if args.objects is not None:
@@ -545,7 +545,7 @@ def _settings_line(args: argparse.Namespace) -> str:
     polar = args.polar + (f" x {args.polar_iterations}" if args.polar == "iterative" else "")
     return (
         f"device {wp.get_device()}, polar {polar}, {args.substeps} substeps per frame, threads "
-        f"{args.threads or 'auto'}, reassociate {'off' if args.no_reassociate else 'on'}"
+        f"{args.threads or 'auto'}, reassociate {'on' if args.reassociate else 'off'}"
     )
 
 

@@ -215,9 +215,10 @@ class Solver:
         accumulate64: for float32 models, do the arithmetic of a substep in
             float64 and store float32 (default; a resting float32 object
             drifts otherwise). False is pure float32.
-        reassociate: compile the step kernel so that floating-point sums may
-            be reordered (``StepFeatures.reassociate``; default). False keeps
-            the source's order of every operation.
+        reassociate: compile the step kernel at -O3 with floating-point sums
+            that clang may reorder (``StepFeatures.reassociate``). Off by
+            default: it is not faster on the CPU (``shapematch bench
+            --reassociate`` measures it).
     """
 
     def __init__(
@@ -230,7 +231,7 @@ class Solver:
         threads: int | None = None,
         diagnostics: bool = False,
         accumulate64: bool = True,
-        reassociate: bool = True,
+        reassociate: bool = False,
     ):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"substep length must be > 0 [s], got {dt}")

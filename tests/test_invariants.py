@@ -763,7 +763,7 @@ def test_float32_positions_are_offsets_from_a_moving_float64_origin():
 
 @pytest.mark.parametrize("precision", PRECISIONS)
 def test_non_finite_positions_still_show_with_reassociated_sums(precision):
-    """The step kernel compiled with reassociation (the default) keeps NaN and inf visible.
+    """The step kernel with reassociated sums (``Solver(reassociate=True)``) keeps NaN and inf visible.
 
     One vertex of the first object is set to NaN, one of the second to inf;
     after a substep (ground and gravity on, so the bounce path is compiled
@@ -784,7 +784,7 @@ def test_non_finite_positions_still_show_with_reassociated_sums(precision):
     x[starts[0] + 3] = np.nan
     x[starts[1] + 5, 2] = np.inf
     state.x.assign(x)
-    solver = Solver(model, DT / 8, polar="iterative", polar_iterations=2, threads=1)
+    solver = Solver(model, DT / 8, polar="iterative", polar_iterations=2, threads=1, reassociate=True)
     assert solver.features.reassociate
     solver.advance(state, 1)
     finite = np.isfinite(state.positions()).all(axis=1)
