@@ -3,6 +3,7 @@
 - ``extremes``: the stability matrix at the extremes (``docs/extremes.md``);
 - ``rest``: do resting contacts (stacks, piles, slopes) stay at rest;
 - ``pile``: the cost of object-object contact in piles of 100 to 10 000 objects;
+- ``bench_ab``: this checkout's throughput against an earlier commit's, in one process;
 - ``error_budget``: what ``shapematch run --max-error E`` picks, and achieves against tradeoff's reference;
 - ``render_preview``: a quick matplotlib picture of a USD frame (the README's gallery);
 - ``blender_check``: opens an output file in Blender (run inside Blender's Python).
