@@ -10,54 +10,17 @@ RMS rest radius L = sqrt(Σ m |q|² / M) [m], RMS over the object's vertices
 and frames 1..N; the worst object counts. It is dimensionless: E = 0.01 is 1 %
 of the object's size.
 
-The estimate comes from a pilot over the first moments of the scene:
-
-1. the scene cut to at most :data:`PILOT_OBJECTS` objects
-   (:func:`~shapematch_warp.tradeoff.subset_scene`) and to a window of W
-   frames: :data:`PILOT_MARGIN` s past the last object's first ground contact
-   in a run at n0 substeps per frame, at most :data:`PILOT_MAX_FRAMES` and at
-   most N. n0 is the first of 4, 8, 16, ... at which alpha = min(1, k h²)
-   does not saturate;
-2. runs over the window at n0, 2 n0 and 4 n0 substeps with the first
-   candidate arithmetic, every other arithmetic at 4 n0, and a pilot
-   reference: float64, svd64, n_ref = :data:`REFERENCE_FACTOR` x 4 n0
-   substeps, and the same at n_ref / 2;
-3. each run's error estimate over the whole run: per object and frame against
-   the pilot reference inside the window; beyond it, up to frame N, growing
-   linearly at the rate it grew inside the window after the object's first
-   contact (over the window's second half for an object that did not touch),
-   never falling;
-4. the error at n substeps is C n^-p plus what another arithmetic added at
-   4 n0. The runs at 2 n0 and 4 n0 give p and C (their errors against the
-   pilot reference are C (n^-p - n_ref^-p): the reference's own error taken
-   out, as in Richardson extrapolation), p clamped to [0.5, 2]. The runs at
-   n0 are often not yet first order (a contact that the coarse step resolves
-   differently) and only enter the floor test below. A second reference at
-   half the substeps checks the model where the steps are fine: what their
-   difference has beyond C ((n_ref/2)^-p - n_ref^-p) is error that finer
-   steps do not remove (sliding friction), the residual, added to every
-   estimate;
-5. the pick: of the candidates (substeps 1, 2, 4, ... 64 where alpha does
-   not saturate, x float32 or float64 x the iterative rotation (2
-   iterations) or svd64), the one of least cost (substeps x the arithmetic's
-   wall time per substep, measured in the pilot) whose estimate x
-   :data:`SAFETY` is at most E.
-
-The floor test uses the successive differences D1, D2: the worst object's
-RMS distance (over the window, / L) between the runs at n0 and 2 n0, and at
-2 n0 and 4 n0. Where D2 > :data:`FLOOR_RATIO` x D1 (halving the step changes
-the run almost as much as the halving before), or the 4 n0 run's estimate is
-above FLOOR_RATIO x the 2 n0 run's, the error does not fall with the step
-(Coulomb friction in position form does not converge in h, docs/tradeoff.md):
-the floor is the 4 n0 run's estimate and only the measured runs are
-candidates. An E that no candidate meets raises :class:`ErrorBudgetError`.
-
-What the estimate is: inside the window a measurement against a reference
-16 times finer; beyond it an extrapolation, which over-estimates scenes that
-come to rest and under-estimates later first contacts or tumbles the window
-does not see. BENCHMARKS.md ("Error budgets", ``python -m tools.error_budget``)
-compares estimates with errors measured against tradeoff's converged
-reference.
+The estimate comes from a pilot: the scene cut to at most
+:data:`PILOT_OBJECTS` objects and to a window of frames around the first
+ground contacts, run at 3 substep counts and each arithmetic against a
+float64 pilot reference; the error constant and order come from those runs
+(Richardson: the reference's own error taken out), the estimate is
+extrapolated to the whole run, and the cheapest candidate whose estimate x
+:data:`SAFETY` is at most E wins. Where the error stops falling with the step
+(sliding friction), or no candidate meets E, :class:`ErrorBudgetError` says
+so. docs/tradeoff.md ("How the pilot estimates") has each step and its
+constants; BENCHMARKS.md ("Error budgets") compares estimates with errors
+measured against tradeoff's converged reference.
 """
 
 from __future__ import annotations
