@@ -40,6 +40,7 @@ from .tradeoff import (
     CONTACT_TOL,
     DEFAULT_MAX_OBJECTS,
     Knobs,
+    configured,
     object_errors,
     object_sizes,
     object_vertex_starts,
@@ -320,7 +321,7 @@ def choose_settings(
         # Nothing is simulated after frame 0: every setting is exact; take the cheapest.
         report.knobs, report.estimate = dataclasses.replace(first, substeps=substeps[0]), 0.0
         report.pilot_seconds = time.perf_counter() - t0
-        return _configured(scene, report.knobs), report
+        return configured(scene, report.knobs), report
     size = object_sizes(pilot, device)
     starts = object_vertex_starts(pilot)
 
@@ -400,7 +401,7 @@ def choose_settings(
     best = min(near, key=lambda k: (rank[_arith(k.knobs)], k.knobs.substeps))
     report.knobs, report.estimate = best.knobs, best.estimate
     say(report.line())
-    return _configured(scene, best.knobs), report
+    return configured(scene, best.knobs), report
 
 
 def _arith(k: Knobs) -> tuple[str, str, int]:
@@ -421,15 +422,3 @@ def _unreachable(r: BudgetReport) -> str:
         f"candidate ({k.substeps} substeps, {k.precision}, {k.polar}) is estimated at {r.estimate:.2g}"
         f"{part}, over {r.max_error:g} / {SAFETY:g} ({pilot})"
     )
-
-
-def _configured(scene: Scene, knobs: Knobs) -> Scene:
-    sim = dataclasses.replace(
-        scene.simulation,
-        substeps=knobs.substeps,
-        precision=knobs.precision,
-        polar=knobs.polar,
-        polar_iterations=knobs.polar_iterations,
-        max_error=None,
-    )
-    return dataclasses.replace(scene, simulation=sim)

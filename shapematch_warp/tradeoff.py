@@ -282,13 +282,15 @@ def with_model(scene: Scene, model: str | None, fit: str | None = None) -> Scene
     return dataclasses.replace(scene, objects=objects)
 
 
-def _configured(scene: Scene, knobs: Knobs) -> Scene:
+def configured(scene: Scene, knobs: Knobs) -> Scene:
+    """``scene`` with the knobs' substeps, precision, polar settings and overrides (no error budget)."""
     sim = dataclasses.replace(
         scene.simulation,
         substeps=knobs.substeps,
         precision=knobs.precision,
         polar=knobs.polar,
         polar_iterations=knobs.polar_iterations,
+        max_error=None,
     )
     return dataclasses.replace(with_model(scene, *knobs.variant), simulation=sim)
 
@@ -311,7 +313,7 @@ def simulate(
     """
     import warp as wp
 
-    sc = _configured(scene, knobs)
+    sc = configured(scene, knobs)
     model = sc.build(device=device, precision=knobs.precision)
     solver = sc.make_solver(model, threads=threads, accumulate64=knobs.accumulate64)
     try:
