@@ -145,49 +145,29 @@ def run_scene(
     events: Callable[[str], None] | None = None,
     observer: Observer | None = None,
 ) -> RunSummary:
-    """Simulates a scene and streams it to a USD file.
-
-    Frame 0 is the initial state; each frame after it advances the scene's
-    ``substeps`` and is written at once, so memory does not grow with the run.
+    """Simulates a scene and streams it to a USD file, frame by frame (memory does not grow with the run).
 
     Args:
-        scene: a :class:`Scene`, or the path of a scene file to load.
-        output: the USD file (``.usd``, ``.usdc`` or ``.usda``); default
-            :func:`default_output_path`. Ignored when ``write`` is False.
-        frames: frames after frame 0; default the scene's ``simulation.frames``.
-        device: Warp device, e.g. ``"cpu"`` or ``"cuda:0"`` (default: Warp's default).
-        precision: ``"float32"`` or ``"float64"``; default the scene's.
-        write: False to simulate without writing anything (benchmarks).
-        progress: called as ``progress(frame, frames)`` after each frame.
-        threads: CPU shards launched in parallel (default: the CPU count).
-        quality: a preset of :data:`~shapematch_warp.quality.QUALITY_PRESETS`
-            replacing substeps, precision, polar and ``accumulate64`` (an
-            explicit ``precision`` still wins); None: the scene's settings.
-        max_error: an error budget in (0, 1) (RMS vertex error over the run /
-            the object's RMS rest radius, worst object): a pilot picks the
-            cheapest substeps, precision and polar that meet it
-            (:func:`~shapematch_warp.error_budget.choose_settings`; an explicit
-            ``precision`` limits the choice to it); default the scene's
-            ``max_error`` where ``quality`` is None.
-        output_settings: how the USD is written (start frame, frame step, up
-            axis, velocities, normals, layer); default the scene's ``[output]``.
-        events: called with ``"pilot"`` before an error budget's pilot,
-            ``"building"`` before the model is built,
-            ``"compiling"`` before the solver loads (and if need be compiles)
-            its kernels, and ``"simulating"`` before frame 1.
-        observer: ``observer(frame, state, model)`` after every frame 0..``frames``
-            (whatever ``frame_step``), untimed; it must not change the state.
+        scene: a :class:`Scene`, or the path of a scene file.
+        output: the USD file (.usd, .usdc, .usda); default :func:`default_output_path`.
+        frames: frames after frame 0; default the scene's.
+        device, precision, threads: Warp device, storage precision and CPU shards; default the scene's/Warp's.
+        write: False to simulate without writing anything.
+        progress: ``progress(frame, frames)`` after each frame.
+        quality: a :data:`~shapematch_warp.quality.QUALITY_PRESETS` name replacing the solver settings.
+        max_error: an error budget in (0, 1) for
+            :func:`~shapematch_warp.error_budget.choose_settings`; default the scene's.
+            An explicit ``precision`` wins over ``quality`` and limits ``max_error``'s choice.
+        output_settings: how the USD is written; default the scene's ``[output]``.
+        events: called with ``"pilot"``, ``"building"``, ``"compiling"``, ``"simulating"`` as each begins.
+        observer: ``observer(frame, state, model)`` after every frame, untimed, read-only.
 
     Returns:
         What was done and how fast.
 
     Raises:
-        SceneError: an invalid scene, or an object the builder rejected.
-        ErrorBudgetError: ``max_error`` is below what the scene reaches.
-        OutputError: the output file cannot be created.
-        SimulationError: positions became non-finite.
-        ValueError: invalid ``frames``, ``precision``, ``device``, ``quality`` or
-            ``max_error``, or both ``quality`` and ``max_error``.
+        SceneError, ErrorBudgetError, OutputError, SimulationError (non-finite
+        positions), ValueError (invalid arguments, or both quality and max_error).
     """
     import warp as wp
 
