@@ -549,10 +549,15 @@ def _settings_line(args: argparse.Namespace) -> str:
     )
 
 
+def section_heading(title: str, prog: str, argv: list[str] | None) -> str:
+    """A BENCHMARKS.md heading and the provenance of ``prog`` run with ``argv``, less ``--markdown``."""
+    given = sys.argv[1:] if argv is None else argv
+    return f"## {title}\n\n{provenance(' '.join([prog, *(a for a in given if a != '--markdown')]))}"
+
+
 def _print(args: argparse.Namespace, title: str, table: str, argv: list[str]) -> None:
     if args.markdown:
-        command = " ".join(["shapematch bench", *(a for a in argv if a != "--markdown")])
-        print(f"## {title}\n\n{provenance(command)}\n\n{table}")
+        print(f"{section_heading(title, 'shapematch bench', argv)}\n\n{table}")
     else:
         print(table)
 

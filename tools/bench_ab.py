@@ -130,10 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {case[0]} | {case[3]} | {case[4]} | " + " | ".join(cells) + " |")
     table = "\n".join(lines)
     if args.markdown:
-        command = " ".join(
-            ["python -m tools.bench_ab", *(a for a in (argv or sys.argv[1:]) if a != "--markdown")]
+        heading = bench.section_heading(
+            f"This checkout against {args.base}", "python -m tools.bench_ab", argv
         )
-        print(f"## This checkout against {args.base}\n\n{bench.provenance(command)}\n\n{table}")
+        print(f"{heading}\n\n{table}")
     else:
         print(table)
     return 0

@@ -28,7 +28,7 @@ import warp as wp
 
 from shapematch_warp import tradeoff
 from shapematch_warp.args import int_at_least, number_at_least, number_between
-from shapematch_warp.bench import provenance
+from shapematch_warp.bench import section_heading
 from shapematch_warp.error_budget import SUBSTEP_LADDER, ErrorBudgetError, choose_settings
 from shapematch_warp.quality import QUALITY_PRESETS
 from shapematch_warp.scene_file import load_scene
@@ -115,32 +115,18 @@ def measure(
     for budget in budgets:
         try:
             _, report = choose_settings(scene, budget, frames=frames)
+            picked, refusal = _label(report.knobs), None
         except ErrorBudgetError as exc:
             # What the refusal gave up: the most accurate candidate, run and measured all the same.
-            r = exc.report
-            why = "error floor" if r.floor is not None else f"not within {SUBSTEP_LADDER[-1]} substeps"
-            achieved, seconds = _run(scene, r.knobs, frames, ref.x)
-            rows.append(
-                Row(
-                    name,
-                    budget,
-                    f"refused (exit 2, {why}); most accurate: {_label(r.knobs)}",
-                    ref,
-                    estimate=r.estimate,
-                    achieved=achieved,
-                    pilot=r.pilot_seconds,
-                    run=seconds,
-                    cost=seconds / prod_seconds,
-                )
-            )
-            log(f"  {budget:g}: refused: {exc.message}; {_label(r.knobs)} achieves {achieved:.3g}")
-            continue
+            report, refusal = exc.report, exc.message
+            why = "error floor" if report.floor is not None else f"not within {SUBSTEP_LADDER[-1]} substeps"
+            picked = f"refused (exit 2, {why}); most accurate: {_label(report.knobs)}"
         achieved, seconds = _run(scene, report.knobs, frames, ref.x)
         rows.append(
             Row(
                 name,
                 budget,
-                _label(report.knobs),
+                picked,
                 ref,
                 estimate=report.estimate,
                 achieved=achieved,
@@ -149,7 +135,10 @@ def measure(
                 cost=seconds / prod_seconds,
             )
         )
-        log(f"  {report.line()}: achieved {achieved:.3g}, run {seconds:.3g} s")
+        if refusal is not None:
+            log(f"  {budget:g}: refused: {refusal}; {_label(report.knobs)} achieves {achieved:.3g}")
+        else:
+            log(f"  {report.line()}: achieved {achieved:.3g}, run {seconds:.3g} s")
     return rows
 
 
@@ -235,10 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in measure(path, friction, args.frames, args.budgets, args.ref_max, args.objects, log)
     ]
     if args.markdown:
-        command = " ".join(
-            ["python -m tools.error_budget", *(a for a in (argv or sys.argv[1:]) if a != "--markdown")]
-        )
-        print(f"## Error budgets\n\n{provenance(command)}\n")
+        print(f"{section_heading('Error budgets', 'python -m tools.error_budget', argv)}\n")
     print(table(rows))
     if args.markdown:
         print(

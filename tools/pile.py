@@ -28,7 +28,7 @@ import numpy as np
 import warp as wp
 
 from shapematch_warp.args import int_at_least, int_list
-from shapematch_warp.bench import provenance
+from shapematch_warp.bench import section_heading
 from shapematch_warp.builder import MAX_CONTACT_PROJECTIONS, Material, ModelBuilder
 from shapematch_warp.meshes import make_primitive
 from shapematch_warp.solver import Solver
@@ -136,10 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     key = {(r["objects"], r["iterations"], r["sleep"]): r["us_per_object_step"] for r in rows}
     smallest = rows[0]["objects"]
     if args.markdown:
-        command = " ".join(
-            ["python -m tools.pile", *(a for a in (argv or sys.argv[1:]) if a != "--markdown")]
-        )
-        print(f"## Collisions: piles\n\n{provenance(command)}\n")
+        print(f"{section_heading('Collisions: piles', 'python -m tools.pile', argv)}\n")
     header = "| objects | iterations | sleep | vertices | cost per object-step [µs] | vs smallest |"
     header += f" vs {counts[0]} iterations | vs no sleep | asleep | M vertex-steps/s | share in contacts |"
     print(header)
