@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 import warp as wp
 
 from .goal_map import goal_map_funcs
+from .lanes import lane_funcs, read_sums_func
 from .quadratic import quadratic_funcs
 from .rigid import rigid_funcs
 from .static_contact import NO_BOUNCE, advance_func, collider_struct, static_response_func
@@ -80,6 +81,9 @@ class StepFeatures:
             (``kernels/project.py``) instead of Müller's substep.
         reassociate: compile the CPU code at -O3 and let clang reassociate
             floating-point sums (:func:`~.types.cpu_module_options`).
+        lanes: on the CPU, an object of one group does its vertex passes as
+            vectorised native loops (``kernels/lanes.py``) where nothing but
+            the ground touches it (:func:`uses_lanes`).
     """
 
     linear: bool = True
@@ -98,6 +102,17 @@ class StepFeatures:
     diagnostics: bool = False
     project: bool = False
     reassociate: bool = False
+    lanes: bool = False
+
+
+def uses_lanes(f: StepFeatures) -> bool:
+    """Whether a step kernel of ``f`` runs its single-group objects through ``kernels/lanes.py``.
+
+    Only Müller's substep with at most the ground, without pins, plasticity,
+    collisions or diagnostics: the native loops have no code for those.
+    """
+    excluded = f.project or f.colliders or f.collisions or f.pins or f.plasticity or f.diagnostics
+    return f.lanes and not excluded
 
 
 # The on/off features of a step kernel variant.
@@ -577,6 +592,9 @@ def step_kernel(storage, features: StepFeatures):
     add_to_bounds, write_contact_frame = contact_frame_funcs(storage, f)
     rebase = rebase_func(scalar)
     bounces = (not f.project) and (f.ground or f.colliders)
+    lanes = uses_lanes(f)
+    lane_sums, lane_move = lane_funcs(storage, f.accumulate64, f.ground, f.quadratic)
+    read_sums = read_sums_func(scalar, f.ground, f.quadratic)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=cpu_module_options(f.reassociate))
     def shape_match_step(
@@ -625,6 +643,8 @@ def step_kernel(storage, features: StepFeatures):
         # Solver scratch (read and written):
         vertex_goal_sum: wp.array(dtype=vec3),
         static_held: wp.array(dtype=vec2),
+        lane_sums_out: wp.array2d(dtype=scalar),
+        near_flag: wp.array(dtype=wp.uint8),
         # Contacts out:
         object_lower_out: wp.array(dtype=wp.vec3f),
         object_upper_out: wp.array(dtype=wp.vec3f),
@@ -687,10 +707,17 @@ def step_kernel(storage, features: StepFeatures):
             pw = scalar(1.0)
             if wp.static(f.pins):
                 pw = scalar(group_pin_weight[g0])
-            r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd, bm, bmd = group_sums(
-                start, end, False, True, zero, Sp, s, is_quad, pw, group_members, vertex_rest, vertex_mass,
-                vertex_pinned, x, v,
-            )  # fmt: skip
+            if wp.static(lanes):
+                r = vec3(x[start])
+                lane_sums(o, start, end, is_quad, s, x, v, vertex_rest, vertex_mass, lane_sums_out)
+                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd = read_sums(lane_sums_out, o, is_quad)
+                bm = sum_m
+                bmd = sum_md
+            else:
+                r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd, bm, bmd = group_sums(
+                    start, end, False, True, zero, Sp, s, is_quad, pw, group_members, vertex_rest,
+                    vertex_mass, vertex_pinned, x, v,
+                )  # fmt: skip
             shift, t0, _R, TL, TS, TX = fit_group(
                 g0, model, fit, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq,
                 apq_x, Sp, group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean,
@@ -706,17 +733,33 @@ def step_kernel(storage, features: StepFeatures):
             W_rigid = zero
             if wp.static(bounces):
                 c_rigid, V_rigid, W_rigid = rigid_motion(r, bm, bmd, mv, mdv, mdd)
-            for i in range(start, end):
-                d = goal_delta(i, zero, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
-                xn = move_vertex(
-                    i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed, vertex_pinned,
-                    ground_height, ground_restitution, ground_friction, colliders, org, x_old, v_extra, x, v,
-                    static_held, diag_goal,
+            if wp.static(lanes):
+                # The vertices near the ground are left to move_vertex (their bounce and response).
+                near = lane_move(
+                    start, end, is_quad, s, c, TL, TS, TX, keep, ah, hg, h, org[2], ground_height,
+                    scalar(BOUNCE_MARGIN), x, v, vertex_rest, near_flag,
                 )  # fmt: skip
-                if wp.static(f.collisions):
-                    new_m, new_md, lo, hi = add_to_bounds(
-                        scalar(vertex_mass[i]), xn, r0, new_m, new_md, lo, hi
-                    )
+                if near > 0:
+                    for i in range(start, end):
+                        if near_flag[i] != wp.uint8(0):
+                            d = goal_delta(i, zero, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
+                            move_vertex(
+                                i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed, vertex_pinned,
+                                ground_height, ground_restitution, ground_friction, colliders, org, x_old,
+                                v_extra, x, v, static_held, diag_goal,
+                            )  # fmt: skip
+            else:
+                for i in range(start, end):
+                    d = goal_delta(i, zero, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
+                    xn = move_vertex(
+                        i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed, vertex_pinned,
+                        ground_height, ground_restitution, ground_friction, colliders, org, x_old, v_extra, x,
+                        v, static_held, diag_goal,
+                    )  # fmt: skip
+                    if wp.static(f.collisions):
+                        new_m, new_md, lo, hi = add_to_bounds(
+                            scalar(vertex_mass[i]), xn, r0, new_m, new_md, lo, hi
+                        )
         if wp.static(f.clusters):
             if not single:
                 # Each vertex moves once all its groups' goals are in, to their mean (a sum
@@ -785,7 +828,7 @@ def shape_match(
         ],
         outputs=[
             state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
-            d.vertex_goal_sum, d.static_held,
+            d.vertex_goal_sum, d.static_held, d.lane_sums, d.near_flag,
             c.object_lower, c.object_upper, c.object_center, c.object_frame,
             diag.centroid, diag.apq, diag.rotation, diag.transform, diag.goal,
         ],

@@ -34,8 +34,9 @@ import warp as wp
 
 from .kernels import collide, project, sleep
 from .kernels.collide import ContactFeatures, ContactScratch, contact_scratch
+from .kernels.lanes import SUM_COLUMNS
 from .kernels.polar import POLAR_METHODS
-from .kernels.shape_match import StepFeatures, shape_match
+from .kernels.shape_match import StepFeatures, shape_match, uses_lanes
 from .kernels.sleep import SleepFeatures
 from .kernels.types import compute_scalar, types_for
 from .model import Contacts, Model, State
@@ -101,6 +102,9 @@ class StepData:
         v_extra: velocity of a bounce the motion does not show [m/s], shape [V].
         static_held: what a vertex's static contacts held so far in the substep
             (depth [m], friction budget [m]), shape [V].
+        lane_sums: each object's vertex sums from ``kernels/lanes.py``, shape
+            [O, SUM_COLUMNS] (one row where the step kernel does not use them).
+        near_flag: vertices the lanes left to the kernel's own update, shape [V] (or 1).
         woken: objects a moving neighbour marked this substep, shape [O] (size 1 without sleep).
         contact: the contact passes' buffers, or None without collisions.
         diagnostics: :class:`Diagnostics` (size 1 unless the solver writes them).
@@ -121,6 +125,8 @@ class StepData:
     x_old: wp.array
     v_extra: wp.array
     static_held: wp.array
+    lane_sums: wp.array
+    near_flag: wp.array
     woken: wp.array
     contact: ContactScratch | None
     diagnostics: Diagnostics
@@ -160,6 +166,7 @@ def _step_data(model: Model, dt: float, features: StepFeatures, shards: int, dia
     ground = (m.ground.height, m.ground.restitution, m.ground.friction) if m.ground else (0.0, 0.0, 0.0)
     colliding = m.collisions is not None
     nv = m.vertex_count if colliding else 1
+    lanes = uses_lanes(features)
     with wp.ScopedDevice(m.device):
         nd, gd = (m.vertex_count, m.group_count) if diagnostics else (1, 1)
         return StepData(
@@ -185,6 +192,8 @@ def _step_data(model: Model, dt: float, features: StepFeatures, shards: int, dia
             x_old=wp.zeros(nv, dtype=st.vec3),
             v_extra=wp.zeros(nv, dtype=ct.vec3),
             static_held=wp.zeros(nv, dtype=ct.vec2),
+            lane_sums=wp.zeros((m.object_count if lanes else 1, SUM_COLUMNS), dtype=compute),
+            near_flag=wp.zeros(m.vertex_count if lanes else 1, dtype=wp.uint8),
             woken=wp.zeros(m.object_count if m.sleep else 1, dtype=wp.int32),
             contact=contact_scratch(m, compute, shards) if colliding else None,
             diagnostics=Diagnostics(
@@ -219,6 +228,9 @@ class Solver:
             that clang may reorder (``StepFeatures.reassociate``). Off by
             default: it is not faster on the CPU (``shapematch bench
             --reassociate`` measures it).
+        lanes: on the CPU, the vertex passes of objects of one group as
+            vectorised native loops (``StepFeatures.lanes``; the same sums in
+            another order). False runs Warp's scalar loops everywhere.
     """
 
     def __init__(
@@ -232,6 +244,7 @@ class Solver:
         diagnostics: bool = False,
         accumulate64: bool = True,
         reassociate: bool = False,
+        lanes: bool = True,
     ):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"substep length must be > 0 [s], got {dt}")
@@ -258,6 +271,7 @@ class Solver:
             polar_iterations=int(polar_iterations) if polar == "iterative" else 0,
             diagnostics=diagnostics,
             reassociate=bool(reassociate),
+            lanes=bool(lanes) and model.device.is_cpu,
         )
         self.colliding = model.collisions is not None
         self.iterations = model.collisions.iterations if self.colliding else 1
