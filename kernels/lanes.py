@@ -38,20 +38,24 @@ _QUAD_TERMS = 18
 SUM_COLUMNS = _FIT_TERMS + _MOMENT_TERMS + _QUAD_TERMS
 
 
-def _lane_loop(body: str) -> str:
-    # Runs ``body`` (which reads i and j) for every vertex, 8 lanes wide, then the tail.
+def _lane_loop(body: str, index: str = "k") -> str:
+    # Runs ``body`` (which reads i and j) for k = start..end-1, 8 lanes wide, then the tail;
+    # i = ``index`` (k, or a member list's entry k). Members of a group are distinct, so the
+    # loop may assume its iterations independent.
     return f"""
     {{
     const int n_full = start + (end - start) / {LANES} * {LANES};
     for (int b = start; b < n_full; b += {LANES}) {{
-        #pragma clang loop vectorize(enable)
+        #pragma clang loop vectorize(assume_safety)
         for (int j = 0; j < {LANES}; ++j) {{
-            const int i = b + j;
+            const int k = b + j;
+            const int i = {index};
             {body}
         }}
     }}
-    for (int i = n_full; i < end; ++i) {{
-        const int j = i - n_full;
+    for (int k = n_full; k < end; ++k) {{
+        const int j = k - n_full;
+        const int i = {index};
         {body}
     }}
     }}
@@ -59,20 +63,21 @@ def _lane_loop(body: str) -> str:
 
 
 def _sum_body(part: str) -> str:
-    # One pass's lines: "fit" (Σ m, Σ m q, Σ m d, Σ m d qᵀ), "moments" or "quadratic".
+    # One pass's lines: "fit" (Σ m, Σ m q, Σ m d, Σ m d qᵀ), "moments" (the bounce's),
+    # "mass+moments" (those, then Σ m and Σ m d) or "quadratic".
     lines = [
         "const C mi = C(M[i]);",
         "const C d0 = C(X[3*i]) - r0, d1 = C(X[3*i+1]) - r1, d2 = C(X[3*i+2]) - r2;",
         "const C m0 = mi*d0, m1 = mi*d1, m2 = mi*d2;",
     ]
-    if part != "moments":
-        lines += ["const C q0 = C(Q[3*i]), q1 = C(Q[3*i+1]), q2 = C(Q[3*i+2]);"]
+    if "moments" not in part:
+        lines += ["const C q0 = C(Q[3*i]) - qc0, q1 = C(Q[3*i+1]) - qc1, q2 = C(Q[3*i+2]) - qc2;"]
     if part == "fit":
         lines += ["acc[0][j] += mi;"]
         lines += [f"acc[{1 + a}][j] += mi*q{a};" for a in range(3)]
         lines += [f"acc[{4 + a}][j] += m{a};" for a in range(3)]
         lines += [f"acc[{7 + 3 * a + b}][j] += m{a}*q{b};" for a in range(3) for b in range(3)]
-    elif part == "moments":
+    elif "moments" in part:
         lines += ["const C v0 = C(Vv[3*i]), v1 = C(Vv[3*i+1]), v2 = C(Vv[3*i+2]);"]
         lines += [f"acc[{a}][j] += mi*v{a};" for a in range(3)]
         lines += [
@@ -82,6 +87,8 @@ def _sum_body(part: str) -> str:
         ]
         pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
         lines += [f"acc[{6 + n}][j] += m{a}*d{b};" for n, (a, b) in enumerate(pairs)]
+        if "mass" in part:
+            lines += ["acc[12][j] += mi;"] + [f"acc[{13 + a}][j] += m{a};" for a in range(3)]
     else:
         lines += [
             "const C s0 = s*q0*q0, s1 = s*q1*q1, s2 = s*q2*q2;",
@@ -92,56 +99,57 @@ def _sum_body(part: str) -> str:
     return "\n            ".join(lines)
 
 
-def _sum_pass(part: str, count: int, first_column: int) -> str:
-    # One pass over the vertices into its own lane accumulators, reduced into out[first_column ...].
-    return f"""
-    {{
-    C acc[{count}][{LANES}] = {{}};
-    {_lane_loop(_sum_body(part))}
-    {_reduce(count, first_column)}
-    }}"""
-
-
 def _reduce(count: int, first_column: int) -> str:
     # Lanes added pairwise in a fixed order, into out[first_column ...].
     return f"""
-    for (int k = 0; k < {count}; ++k) {{
-        const C* a = acc[k];
-        out[{first_column} + k] = ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
+    for (int c = 0; c < {count}; ++c) {{
+        const C* a = acc[c];
+        out[{first_column} + c] = ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
     }}
 """
 
 
-def _sums_snippet(storage, scalar, moments: bool, quadratic: bool) -> str:
+def _sum_pass(part: str, count: int, first_column: int, index: str) -> str:
+    # One pass over the vertices into its own lane accumulators, reduced into out[first_column ...].
+    return f"""
+    {{
+    C acc[{count}][{LANES}] = {{}};
+    {_lane_loop(_sum_body(part), index)}
+    {_reduce(count, first_column)}
+    }}"""
+
+
+def _sums_snippet(storage, scalar, parts: tuple, index: str) -> str:
     # Separate passes keep each one's accumulators in registers (the vertices stay in cache).
-    k_mom = _FIT_TERMS
-    k_quad = k_mom + _MOMENT_TERMS
-    passes = _sum_pass("fit", k_mom, 0)
-    if moments:
-        passes += _sum_pass("moments", _MOMENT_TERMS, k_mom)
-    if quadratic:
-        passes += f"if (is_quad) {_sum_pass('quadratic', _QUAD_TERMS, k_quad)}"
+    passes = ""
+    if "fit" in parts:
+        passes += _sum_pass("fit", _FIT_TERMS, 0, index)
+    if "moments" in parts:
+        passes += _sum_pass("moments", _MOMENT_TERMS, _FIT_TERMS, index)
+    if "mass+moments" in parts:
+        # Σ m and Σ m d after the moments, in the first quadratic columns.
+        passes += _sum_pass("mass+moments", _MOMENT_TERMS + 4, _FIT_TERMS, index)
+    if "quadratic" in parts:
+        passes += f"if (is_quad) {_sum_pass('quadratic', _QUAD_TERMS, _FIT_TERMS + _MOMENT_TERMS, index)}"
     return f"""
     typedef {_CTYPE[storage]} S;
     typedef {_CTYPE[scalar]} C;
-    const S* X = reinterpret_cast<const S*>(x.data);
-    const S* Q = reinterpret_cast<const S*>(vertex_rest.data);
-    const S* M = reinterpret_cast<const S*>(vertex_mass.data);
-    const S* Vv = reinterpret_cast<const S*>(v.data);
+    const S* __restrict__ X = reinterpret_cast<const S*>(x.data);
+    const S* __restrict__ Q = reinterpret_cast<const S*>(vertex_rest.data);
+    const S* __restrict__ M = reinterpret_cast<const S*>(vertex_mass.data);
+    const S* __restrict__ Vv = reinterpret_cast<const S*>(v.data);
+    const int* __restrict__ I = reinterpret_cast<const int*>(members.data);
     C* out = reinterpret_cast<C*>(reinterpret_cast<char*>(sums.data) + size_t(row) * sums.strides[0]);
-    const C r0 = C(X[3*start]), r1 = C(X[3*start+1]), r2 = C(X[3*start+2]);
+    const int first = {index.replace("k", "start")};
+    const C r0 = C(X[3*first]), r1 = C(X[3*first+1]), r2 = C(X[3*first+2]);
+    const C qc0 = qc[0], qc1 = qc[1], qc2 = qc[2];
     {passes}
     """
 
 
-def _move_body(ground: bool, quad: bool) -> str:
-    # Every load first, every store last (the stores cannot then alias a later load).
-    lines = [
-        "const S sx0 = X[3*i], sx1 = X[3*i+1], sx2 = X[3*i+2];",
-        "const S sv0 = Vv[3*i], sv1 = Vv[3*i+1], sv2 = Vv[3*i+2];",
-        "const C x0 = C(sx0), x1 = C(sx1), x2 = C(sx2);",
-        "const C q0 = C(Q[3*i]), q1 = C(Q[3*i+1]), q2 = C(Q[3*i+2]);",
-    ]
+def _goal_offset(quad: bool) -> list[str]:
+    # g - x of vertex i: (c - x) + T q~ (x0..x2 loaded).
+    lines = ["const C q0 = C(Q[3*i]) - qc0, q1 = C(Q[3*i+1]) - qc1, q2 = C(Q[3*i+2]) - qc2;"]
     for a in range(3):
         lines.append(f"C g{a} = T[{a}][0]*q0 + T[{a}][1]*q1 + T[{a}][2]*q2;")
     if quad:
@@ -154,8 +162,35 @@ def _move_body(ground: bool, quad: bool) -> str:
                 f"g{a} += (TSq[{a}][0]*s0 + TSq[{a}][1]*s1 + TSq[{a}][2]*s2)"
                 f" + (TXq[{a}][0]*c0 + TXq[{a}][1]*c1 + TXq[{a}][2]*c2);"
             )
+    lines += [f"const C d{a} = (cc{a} - x{a}) + g{a};" for a in range(3)]
+    return lines
+
+
+_GOAL_MAP = """
+    const S* __restrict__ Q = reinterpret_cast<const S*>(vertex_rest.data);
+    C T[3][3], TSq[3][3], TXq[3][3];
+    for (int a = 0; a < 3; ++a) for (int b = 0; b < 3; ++b) {
+        T[a][b] = TL.data[a][b]; TSq[a][b] = TS.data[a][b]; TXq[a][b] = TX.data[a][b];
+    }
+    const C cc0 = c[0], cc1 = c[1], cc2 = c[2];
+    const C qc0 = qc[0], qc1 = qc[1], qc2 = qc[2];
+"""
+
+
+def _move_body(ground: bool, goal: str) -> str:
+    # goal: "linear" / "quadratic" (the object's one goal map) or "summed" (d = G[i] / groups).
+    # Every load first, every store last (the stores cannot then alias a later load).
+    lines = [
+        "const S sx0 = X[3*i], sx1 = X[3*i+1], sx2 = X[3*i+2];",
+        "const S sv0 = Vv[3*i], sv1 = Vv[3*i+1], sv2 = Vv[3*i+2];",
+        "const C x0 = C(sx0), x1 = C(sx1), x2 = C(sx2);",
+    ]
+    if goal == "summed":
+        lines += ["const C wi = C(W[i]);"]
+        lines += [f"const C d{a} = G[3*i+{a}] * wi;" for a in range(3)]
+    else:
+        lines += _goal_offset(goal == "quadratic")
     for a in range(3):
-        lines.append(f"const C d{a} = (cc{a} - x{a}) + g{a};")
         lines.append(f"const C w{a} = (keep*C(sv{a}) + ah*d{a}) + hg{a};")
         lines.append(f"const C n{a} = x{a} + h*w{a};")
     if ground:
@@ -166,30 +201,32 @@ def _move_body(ground: bool, quad: bool) -> str:
         ]
     else:
         lines.append("const bool near = false;")
-    for a in range(3):
-        lines.append(f"X[3*i+{a}] = near ? sx{a} : S(n{a});")
-    for a in range(3):
-        lines.append(f"Vv[3*i+{a}] = near ? sv{a} : S(w{a});")
+    lines += [f"X[3*i+{a}] = near ? sx{a} : S(n{a});" for a in range(3)]
+    lines += [f"Vv[3*i+{a}] = near ? sv{a} : S(w{a});" for a in range(3)]
+    if goal == "summed":
+        lines += [f"G[3*i+{a}] = near ? G[3*i+{a}] : C(0);" for a in range(3)]
     lines += ["F[i] = near ? 1 : 0;", "count[j] += near ? 1 : 0;"]
     return "\n            ".join(lines)
 
 
-def _move_snippet(storage, scalar, ground: bool, quadratic: bool) -> str:
-    loops = _lane_loop(_move_body(ground, False))
-    if quadratic:
-        loops = f"if (is_quad) {{ {_lane_loop(_move_body(ground, True))} }} else {{ {loops} }}"
+def _move_snippet(storage, scalar, ground: bool, quadratic: bool, summed: bool) -> str:
+    if summed:
+        loops = _lane_loop(_move_body(ground, "summed"))
+        setup = """
+    C* __restrict__ G = reinterpret_cast<C*>(goal_sum.data);
+    const S* __restrict__ W = reinterpret_cast<const S*>(inv_groups.data);"""
+    else:
+        loops = _lane_loop(_move_body(ground, "linear"))
+        if quadratic:
+            loops = f"if (is_quad) {{ {_lane_loop(_move_body(ground, 'quadratic'))} }} else {{ {loops} }}"
+        setup = _GOAL_MAP
     return f"""
     typedef {_CTYPE[storage]} S;
     typedef {_CTYPE[scalar]} C;
     S* __restrict__ X = reinterpret_cast<S*>(x.data);
     S* __restrict__ Vv = reinterpret_cast<S*>(v.data);
-    const S* __restrict__ Q = reinterpret_cast<const S*>(vertex_rest.data);
     unsigned char* __restrict__ F = reinterpret_cast<unsigned char*>(near_flag.data);
-    C T[3][3], TSq[3][3], TXq[3][3];
-    for (int a = 0; a < 3; ++a) for (int b = 0; b < 3; ++b) {{
-        T[a][b] = TL.data[a][b]; TSq[a][b] = TS.data[a][b]; TXq[a][b] = TX.data[a][b];
-    }}
-    const C cc0 = c[0], cc1 = c[1], cc2 = c[2];
+    {setup}
     const C hg0 = hg[0], hg1 = hg[1], hg2 = hg[2];
     int count[{LANES}] = {{}};
     {loops}
@@ -199,46 +236,112 @@ def _move_snippet(storage, scalar, ground: bool, quadratic: bool) -> str:
     """
 
 
+def _goal_sum_snippet(storage, scalar, quadratic: bool) -> str:
+    body = "const C x0 = C(X[3*i]), x1 = C(X[3*i+1]), x2 = C(X[3*i+2]);"
+
+    def loop(quad):
+        lines = [body, *_goal_offset(quad)] + [f"G[3*i+{a}] += d{a};" for a in range(3)]
+        return _lane_loop("\n            ".join(lines), "I[k]")
+
+    loops = loop(False)
+    if quadratic:
+        loops = f"if (is_quad) {{ {loop(True)} }} else {{ {loops} }}"
+    return f"""
+    typedef {_CTYPE[storage]} S;
+    typedef {_CTYPE[scalar]} C;
+    const S* __restrict__ X = reinterpret_cast<const S*>(x.data);
+    const int* __restrict__ I = reinterpret_cast<const int*>(members.data);
+    C* __restrict__ G = reinterpret_cast<C*>(goal_sum.data);
+    {_GOAL_MAP}
+    {loops}
+    """
+
+
 @functools.cache
 def lane_funcs(storage, accumulate64: bool, ground: bool, quadratic: bool):
-    """Returns ``(lane_sums, lane_move)`` for one storage precision, with or without the ground.
+    """Returns the native loops of one storage precision, with or without the ground.
 
-    ``quadratic``: the batch has quadratic objects (their code is compiled out otherwise).
+    ``quadratic``: the batch has quadratic objects (their code is compiled out
+    otherwise). A row of ``sums`` has :data:`SUM_COLUMNS` columns, unpacked by
+    :func:`read_sums_func`.
 
-    - ``lane_sums(row, start, end, is_quad, s, x, v, vertex_rest,
-      vertex_mass, sums)`` writes an object's sums over vertices start..end
-      into ``sums[row]`` (:data:`SUM_COLUMNS` columns, unpacked by
-      :func:`read_sums_func`); with the ground, the bounce's moments; the
-      quadratic blocks where ``is_quad``;
-    - ``lane_move(start, end, is_quad, s, c, TL, TS, TX, keep, ah, hg, h,
+    - ``object_sums(row, start, end, is_quad, s, x, v, vertex_rest,
+      vertex_mass, members, qc, sums)``: an object's fit sums over its
+      vertices start..end into ``sums[row]``, with the ground the bounce's
+      moments, the quadratic blocks where ``is_quad``;
+    - ``group_sums(row, start, end, is_quad, s, ...)``: the same over
+      ``members[start:end]`` of a cluster with rest centre ``qc``, without
+      the moments;
+    - ``object_moments(row, start, end, is_quad, s, ...)``: the moments
+      alone, then Σ m and Σ m d (a clustered object's bounce;
+      :func:`read_sums_func`'s ``read_moments``);
+    - ``goal_sums(start, end, is_quad, s, qc, c, TL, TS, TX, x, vertex_rest,
+      members, goal_sum)``: adds g - x of the cluster's goal map to
+      ``goal_sum`` at each member;
+    - ``move(start, end, is_quad, s, qc, c, TL, TS, TX, keep, ah, hg, h,
       org_z, ground, margin, x, v, vertex_rest, near_flag) -> count`` moves
-      every vertex not near the ground and returns how many are (flagged 1 in
-      ``near_flag``, untouched).
+      every vertex start..end not near the ground towards its goal and
+      returns how many are near (flagged 1 in ``near_flag``, untouched);
+    - ``move_summed(start, end, keep, ah, hg, h, org_z, ground, margin, x,
+      v, goal_sum, inv_groups, near_flag) -> count``: the same towards the
+      mean of a clustered vertex's goals (``goal_sum`` zeroed where moved).
     """
     scalar = compute_scalar(storage, accumulate64)
     st, t = types_for(storage), types_for(scalar)
     vec3, mat33 = t.vec3, t.mat33
+    object_parts = ("fit", "moments", "quadratic") if ground else ("fit", "quadratic")
+    if not quadratic:
+        object_parts = object_parts[:-1]
+    sums_snippets = (
+        _sums_snippet(storage, scalar, object_parts, "k"),
+        _sums_snippet(storage, scalar, ("fit", "quadratic") if quadratic else ("fit",), "I[k]"),
+        _sums_snippet(storage, scalar, ("mass+moments",), "k"),
+    )
+    sums_funcs = []
+    for snippet in sums_snippets:
 
-    @wp.func_native(_sums_snippet(storage, scalar, ground, quadratic))
-    def lane_sums(
-        row: int,
+        @wp.func_native(snippet)
+        def sums_func(
+            row: int,
+            start: int,
+            end: int,
+            is_quad: bool,
+            s: scalar,
+            x: wp.array(dtype=st.vec3),
+            v: wp.array(dtype=st.vec3),
+            vertex_rest: wp.array(dtype=st.vec3),
+            vertex_mass: wp.array(dtype=st.scalar),
+            members: wp.array(dtype=wp.int32),
+            qc: vec3,
+            sums: wp.array2d(dtype=scalar),
+        ): ...
+
+        sums_funcs.append(sums_func)
+
+    @wp.func_native(_goal_sum_snippet(storage, scalar, quadratic))
+    def goal_sums(
         start: int,
         end: int,
         is_quad: bool,
         s: scalar,
+        qc: vec3,
+        c: vec3,
+        TL: mat33,
+        TS: mat33,
+        TX: mat33,
         x: wp.array(dtype=st.vec3),
-        v: wp.array(dtype=st.vec3),
         vertex_rest: wp.array(dtype=st.vec3),
-        vertex_mass: wp.array(dtype=st.scalar),
-        sums: wp.array2d(dtype=scalar),
+        members: wp.array(dtype=wp.int32),
+        goal_sum: wp.array(dtype=vec3),
     ): ...
 
-    @wp.func_native(_move_snippet(storage, scalar, ground, quadratic))
-    def lane_move(
+    @wp.func_native(_move_snippet(storage, scalar, ground, quadratic, False))
+    def move(
         start: int,
         end: int,
         is_quad: bool,
         s: scalar,
+        qc: vec3,
         c: vec3,
         TL: mat33,
         TS: mat33,
@@ -256,15 +359,36 @@ def lane_funcs(storage, accumulate64: bool, ground: bool, quadratic: bool):
         near_flag: wp.array(dtype=wp.uint8),
     ) -> int: ...
 
-    return lane_sums, lane_move
+    @wp.func_native(_move_snippet(storage, scalar, ground, quadratic, True))
+    def move_summed(
+        start: int,
+        end: int,
+        keep: scalar,
+        ah: scalar,
+        hg: vec3,
+        h: scalar,
+        org_z: scalar,
+        ground: scalar,
+        margin: scalar,
+        x: wp.array(dtype=st.vec3),
+        v: wp.array(dtype=st.vec3),
+        goal_sum: wp.array(dtype=vec3),
+        inv_groups: wp.array(dtype=st.scalar),
+        near_flag: wp.array(dtype=wp.uint8),
+    ) -> int: ...
+
+    object_sums, group_sums, object_moments = sums_funcs
+    return object_sums, group_sums, object_moments, goal_sums, move, move_summed
 
 
 @functools.cache
 def read_sums_func(scalar, moments: bool, quadratic: bool):
-    """Returns ``read_sums(sums, row, is_quad) -> (sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd)``.
+    """Returns ``(read_sums, read_moments)``, which unpack a row of :func:`lane_funcs`' sums.
 
-    Terms :func:`lane_funcs` did not sum (the moments without ``moments``,
-    the quadratic blocks of a non-quadratic object) are zero.
+    - ``read_sums(sums, row, is_quad) -> (sum_m, sum_mq, sum_md, apq, apq_sq,
+      apq_x, mv, mdv, mdd)``: terms that were not summed (the moments without
+      ``moments``, the quadratic blocks of a non-quadratic object) are zero;
+    - ``read_moments(sums, row) -> (m, md, mv, mdv, mdd)``: a row of ``object_moments``.
     """
     t = types_for(scalar)
     vec3, mat33 = t.vec3, t.mat33
@@ -283,18 +407,21 @@ def read_sums_func(scalar, moments: bool, quadratic: bool):
         return vec3(sums[o, k], sums[o, k + 1], sums[o, k + 2])
 
     @wp.func
+    def moments_at(sums: wp.array2d(dtype=scalar), o: int):
+        k = k_mom + 6
+        d00, d01, d02 = sums[o, k], sums[o, k + 1], sums[o, k + 2]
+        d11, d12, d22 = sums[o, k + 3], sums[o, k + 4], sums[o, k + 5]
+        mdd = mat33(d00, d01, d02, d01, d11, d12, d02, d12, d22)
+        return vec_at(sums, o, k_mom), vec_at(sums, o, k_mom + 3), mdd
+
+    @wp.func
     def read_sums(sums: wp.array2d(dtype=scalar), o: int, is_quad: bool):
         zero = vec3(scalar(0.0))
         mv = zero
         mdv = zero
         mdd = mat33(scalar(0.0))
         if wp.static(moments):
-            mv = vec_at(sums, o, k_mom)
-            mdv = vec_at(sums, o, k_mom + 3)
-            k = k_mom + 6
-            d00, d01, d02 = sums[o, k], sums[o, k + 1], sums[o, k + 2]
-            d11, d12, d22 = sums[o, k + 3], sums[o, k + 4], sums[o, k + 5]
-            mdd = mat33(d00, d01, d02, d01, d11, d12, d02, d12, d22)
+            mv, mdv, mdd = moments_at(sums, o)
         apq_sq = mat33(scalar(0.0))
         apq_x = mat33(scalar(0.0))
         if wp.static(quadratic):
@@ -305,4 +432,9 @@ def read_sums_func(scalar, moments: bool, quadratic: bool):
         sum_md = vec_at(sums, o, 4)
         return sums[o, 0], sum_mq, sum_md, mat_at(sums, o, 7), apq_sq, apq_x, mv, mdv, mdd
 
-    return read_sums
+    @wp.func
+    def read_moments(sums: wp.array2d(dtype=scalar), o: int):
+        mv, mdv, mdd = moments_at(sums, o)
+        return sums[o, k_quad], vec_at(sums, o, k_quad + 1), mv, mdv, mdd
+
+    return read_sums, read_moments

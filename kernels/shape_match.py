@@ -451,6 +451,11 @@ def cluster_funcs(storage, features: StepFeatures):
     vec3, mat33 = t.vec3, t.mat33
     fit_group = goal_map_funcs(storage, f)
     group_sums, goal_delta = group_funcs(storage, f)
+    lanes = uses_lanes(f)
+    _object_sums, lane_group_sums, _moments, lane_goal_sums, _move, _move_summed = lane_funcs(
+        storage, f.accumulate64, f.ground, f.quadratic
+    )
+    read_sums, _read_moments = read_sums_func(scalar, f.ground, f.quadratic)
 
     @wp.func
     def cluster_goals(
@@ -480,6 +485,7 @@ def cluster_funcs(storage, features: StepFeatures):
         group_rotation: wp.array(dtype=st.quat),
         group_plastic: wp.array(dtype=st.mat33),
         vertex_goal_sum: wp.array(dtype=vec3),
+        lane_sums_out: wp.array2d(dtype=scalar),
         diag_centroid: wp.array(dtype=st.vec3),
         diag_apq: wp.array(dtype=st.mat39),
         diag_rotation: wp.array(dtype=st.mat33),
@@ -497,10 +503,19 @@ def cluster_funcs(storage, features: StepFeatures):
             pw = scalar(1.0)
             if wp.static(f.pins):
                 pw = scalar(group_pin_weight[g])
-            r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd, _bm, _bmd = group_sums(
-                m0, m1, True, False, qc, Sp, s, is_quad, pw, group_members, vertex_rest, vertex_mass,
-                vertex_pinned, x, v,
-            )  # fmt: skip
+            if wp.static(lanes):
+                r = vec3(x[group_members[m0]])
+                lane_group_sums(
+                    g, m0, m1, is_quad, s, x, v, vertex_rest, vertex_mass, group_members, qc, lane_sums_out
+                )
+                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd = read_sums(
+                    lane_sums_out, g, is_quad
+                )
+            else:
+                r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd, _bm, _bmd = group_sums(
+                    m0, m1, True, False, qc, Sp, s, is_quad, pw, group_members, vertex_rest, vertex_mass,
+                    vertex_pinned, x, v,
+                )  # fmt: skip
             shift, t0, R, TL, TS, TX = fit_group(
                 g, model, fit, is_quad, beta, plastic_h, plastic, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x,
                 Sp, group_aqq_inv, group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_rotation,
@@ -512,9 +527,14 @@ def cluster_funcs(storage, features: StepFeatures):
             if wp.static(f.diagnostics):
                 diag_centroid[g] = st.vec3(c + org)
             c = c - t0
-            for k in range(m0, m1):
-                i = group_members[k]
-                vertex_goal_sum[i] += goal_delta(i, qc, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
+            if wp.static(lanes):
+                lane_goal_sums(
+                    m0, m1, is_quad, s, qc, c, TL, TS, TX, x, vertex_rest, group_members, vertex_goal_sum
+                )
+            else:
+                for k in range(m0, m1):
+                    i = group_members[k]
+                    vertex_goal_sum[i] += goal_delta(i, qc, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
         return frame
 
     return cluster_goals
@@ -593,8 +613,10 @@ def step_kernel(storage, features: StepFeatures):
     rebase = rebase_func(scalar)
     bounces = (not f.project) and (f.ground or f.colliders)
     lanes = uses_lanes(f)
-    lane_sums, lane_move = lane_funcs(storage, f.accumulate64, f.ground, f.quadratic)
-    read_sums = read_sums_func(scalar, f.ground, f.quadratic)
+    lane_sums, _group_sums, lane_moments, _goal_sums, lane_move, lane_move_summed = lane_funcs(
+        storage, f.accumulate64, f.ground, f.quadratic
+    )
+    read_sums, read_moments = read_sums_func(scalar, f.ground, f.quadratic)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=cpu_module_options(f.reassociate))
     def shape_match_step(
@@ -644,6 +666,7 @@ def step_kernel(storage, features: StepFeatures):
         vertex_goal_sum: wp.array(dtype=vec3),
         static_held: wp.array(dtype=vec2),
         lane_sums_out: wp.array2d(dtype=scalar),
+        lane_moments_out: wp.array2d(dtype=scalar),
         near_flag: wp.array(dtype=wp.uint8),
         # Contacts out:
         object_lower_out: wp.array(dtype=wp.vec3f),
@@ -709,8 +732,23 @@ def step_kernel(storage, features: StepFeatures):
                 pw = scalar(group_pin_weight[g0])
             if wp.static(lanes):
                 r = vec3(x[start])
-                lane_sums(o, start, end, is_quad, s, x, v, vertex_rest, vertex_mass, lane_sums_out)
-                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd = read_sums(lane_sums_out, o, is_quad)
+                lane_sums(
+                    g0,
+                    start,
+                    end,
+                    is_quad,
+                    s,
+                    x,
+                    v,
+                    vertex_rest,
+                    vertex_mass,
+                    group_members,
+                    zero,
+                    lane_sums_out,
+                )
+                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd = read_sums(
+                    lane_sums_out, g0, is_quad
+                )
                 bm = sum_m
                 bmd = sum_md
             else:
@@ -736,7 +774,7 @@ def step_kernel(storage, features: StepFeatures):
             if wp.static(lanes):
                 # The vertices near the ground are left to move_vertex (their bounce and response).
                 near = lane_move(
-                    start, end, is_quad, s, c, TL, TS, TX, keep, ah, hg, h, org[2], ground_height,
+                    start, end, is_quad, s, zero, c, TL, TS, TX, keep, ah, hg, h, org[2], ground_height,
                     scalar(BOUNCE_MARGIN), x, v, vertex_rest, near_flag,
                 )  # fmt: skip
                 if near > 0:
@@ -769,27 +807,46 @@ def step_kernel(storage, features: StepFeatures):
                     group_members, group_rest_center, group_quad_inv_size, group_aqq_inv, group_aqq_inv_sqrt,
                     group_aqq_inv_quad, group_quad_mean, group_pin_weight, vertex_rest, vertex_mass,
                     vertex_pinned, x, v,
-                    group_rotation_out, group_plastic_out, vertex_goal_sum, diag_centroid, diag_apq,
-                    diag_rotation, diag_transform,
+                    group_rotation_out, group_plastic_out, vertex_goal_sum, lane_sums_out, diag_centroid,
+                    diag_apq, diag_rotation, diag_transform,
                 )  # fmt: skip
                 c_rigid = zero
                 V_rigid = zero
                 W_rigid = zero
                 if wp.static(bounces):
-                    r, m, md, mv, mdv, mdd = object_moments(start, end, vertex_mass, x, v)
+                    if wp.static(lanes):
+                        r = vec3(x[start])
+                        lane_moments(
+                            o, start, end, is_quad, s, x, v, vertex_rest, vertex_mass, group_members, zero,
+                            lane_moments_out,
+                        )  # fmt: skip
+                        m, md, mv, mdv, mdd = read_moments(lane_moments_out, o)
+                    else:
+                        r, m, md, mv, mdv, mdd = object_moments(start, end, vertex_mass, x, v)
                     c_rigid, V_rigid, W_rigid = rigid_motion(r, m, md, mv, mdv, mdd)
-                for i in range(start, end):
-                    d = vertex_goal_sum[i] * scalar(vertex_inv_group_count[i])
-                    vertex_goal_sum[i] = vec3(scalar(0.0))
-                    xn = move_vertex(
-                        i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed, vertex_pinned,
-                        ground_height, ground_restitution, ground_friction, colliders, org, x_old, v_extra, x,
-                        v, static_held, diag_goal,
+                near = end - start
+                if wp.static(lanes):
+                    near = lane_move_summed(
+                        start, end, keep, ah, hg, h, org[2], ground_height, scalar(BOUNCE_MARGIN), x, v,
+                        vertex_goal_sum, vertex_inv_group_count, near_flag,
                     )  # fmt: skip
-                    if wp.static(f.collisions):
-                        new_m, new_md, lo, hi = add_to_bounds(
-                            scalar(vertex_mass[i]), xn, r0, new_m, new_md, lo, hi
-                        )
+                if near > 0:
+                    for i in range(start, end):
+                        moved = False
+                        if wp.static(lanes):
+                            moved = near_flag[i] == wp.uint8(0)
+                        if not moved:
+                            d = vertex_goal_sum[i] * scalar(vertex_inv_group_count[i])
+                            vertex_goal_sum[i] = vec3(scalar(0.0))
+                            xn = move_vertex(
+                                i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed,
+                                vertex_pinned, ground_height, ground_restitution, ground_friction, colliders,
+                                org, x_old, v_extra, x, v, static_held, diag_goal,
+                            )  # fmt: skip
+                            if wp.static(f.collisions):
+                                new_m, new_md, lo, hi = add_to_bounds(
+                                    scalar(vertex_mass[i]), xn, r0, new_m, new_md, lo, hi
+                                )
         shift = vec3(scalar(0.0))
         if wp.static(local and not f.project):
             shift = rebase(o, vec3(x[start]), scalar(group_quad_inv_size[g0]), origin_out)
@@ -828,7 +885,7 @@ def shape_match(
         ],
         outputs=[
             state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
-            d.vertex_goal_sum, d.static_held, d.lane_sums, d.near_flag,
+            d.vertex_goal_sum, d.static_held, d.lane_sums, d.lane_moments, d.near_flag,
             c.object_lower, c.object_upper, c.object_center, c.object_frame,
             diag.centroid, diag.apq, diag.rotation, diag.transform, diag.goal,
         ],

@@ -12,14 +12,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shapematch_warp import Material, ModelBuilder, Solver
+from shapematch_warp import Clusters, Material, ModelBuilder, Solver
 from shapematch_warp.kernels.shape_match import uses_lanes
 from shapematch_warp.meshes import make_primitive
 
 DT = 1.0 / 240.0
 
 
-def _batch(precision: str, ground: bool, models=("rigid", "linear", "quadratic")):
+def _batch(precision: str, ground: bool, models=("rigid", "linear", "quadratic"), clusters=None):
     # Objects of 4, 8, 12, 42 and 162 vertices (lane tails of 4, 0, 4, 2 and 2), every model.
     tetra = np.array([[0.0, 0.0, 0.0], [0.4, 0.0, 0.0], [0.0, 0.3, 0.0], [0.1, 0.1, 0.3]])
     meshes = [
@@ -38,7 +38,7 @@ def _batch(precision: str, ground: bool, models=("rigid", "linear", "quadratic")
             mat = Material(model=model, stiffness=2.0e4, beta=0.5, damping=0.5)
             b.add_object(
                 vertices, None, mat, position=(1.5 * k, 0.0, 0.8 + 0.1 * k), velocity=(0.3, -0.2, 0.0),
-                angular_velocity=(0.5, 1.0, -2.0),
+                angular_velocity=(0.5, 1.0, -2.0), clusters=clusters if len(vertices) > 12 else None,
             )  # fmt: skip
             k += 1
     return b.finalize(device="cpu", precision=precision)
@@ -69,6 +69,20 @@ def test_lanes_follow_the_warp_loops(precision, ground):
     if ground:
         assert x_lanes[:, 2].min() >= -1e-6  # and it rests on the ground, not below
         assert x_lanes[:, 2].min() <= 1e-3
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_clustered_lanes_follow_the_warp_loops(precision):
+    # Objects of 42 and 162 vertices in 2 x 2 x 2 overlapping clusters, beside unclustered ones.
+    model = _batch(precision, True, models=("linear", "quadratic"), clusters=Clusters(count=(2, 2, 2)))
+    assert model.has_clusters
+    fast, x_lanes, v_lanes = _run(model, True, 360)
+    _, x_warp, v_warp = _run(model, False, 360)
+    assert uses_lanes(fast.features)
+    tol = 1e-5 if precision == "float32" else 1e-8
+    assert np.abs(x_lanes - x_warp).max() <= tol * (1.0 + np.abs(x_warp).max())
+    assert np.abs(v_lanes - v_warp).max() <= tol * (1.0 + np.abs(v_warp).max())
+    assert x_lanes[:, 2].min() >= -1e-6
 
 
 @pytest.mark.parametrize("ground", [True, False])
