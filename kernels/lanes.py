@@ -205,7 +205,7 @@ def _move_body(ground: bool, goal: str) -> str:
     lines += [f"Vv[3*i+{a}] = near ? sv{a} : S(w{a});" for a in range(3)]
     if goal == "summed":
         lines += [f"G[3*i+{a}] = near ? G[3*i+{a}] : C(0);" for a in range(3)]
-    lines += ["F[i] = near ? 1 : 0;", "count[j] += near ? 1 : 0;"]
+    lines += ["F[i] = near ? 1 : 0;"]
     return "\n            ".join(lines)
 
 
@@ -225,13 +225,17 @@ def _move_snippet(storage, scalar, ground: bool, quadratic: bool, summed: bool) 
     typedef {_CTYPE[scalar]} C;
     S* __restrict__ X = reinterpret_cast<S*>(x.data);
     S* __restrict__ Vv = reinterpret_cast<S*>(v.data);
-    unsigned char* __restrict__ F = reinterpret_cast<unsigned char*>(near_flag.data);
+    int* __restrict__ F = reinterpret_cast<int*>(near_list.data);
     {setup}
     const C hg0 = hg[0], hg1 = hg[1], hg2 = hg[2];
-    int count[{LANES}] = {{}};
     {loops}
+    // The flags become the list of the near vertices, in place from near_list[start].
     int total = 0;
-    for (int j = 0; j < {LANES}; ++j) total += count[j];
+    for (int i = start; i < end; ++i) {{
+        const int near = F[i];
+        F[start + total] = i;
+        total += near;
+    }}
     return total;
     """
 
@@ -279,11 +283,12 @@ def lane_funcs(storage, accumulate64: bool, ground: bool, quadratic: bool):
       members, goal_sum)``: adds g - x of the cluster's goal map to
       ``goal_sum`` at each member;
     - ``move(start, end, is_quad, s, qc, c, TL, TS, TX, keep, ah, hg, h,
-      org_z, ground, margin, x, v, vertex_rest, near_flag) -> count`` moves
+      org_z, ground, margin, x, v, vertex_rest, near_list) -> count`` moves
       every vertex start..end not near the ground towards its goal and
-      returns how many are near (flagged 1 in ``near_flag``, untouched);
+      returns how many are near (untouched; their indices in
+      ``near_list[start:start + count]``);
     - ``move_summed(start, end, keep, ah, hg, h, org_z, ground, margin, x,
-      v, goal_sum, inv_groups, near_flag) -> count``: the same towards the
+      v, goal_sum, inv_groups, near_list) -> count``: the same towards the
       mean of a clustered vertex's goals (``goal_sum`` zeroed where moved).
     """
     scalar = compute_scalar(storage, accumulate64)
@@ -356,7 +361,7 @@ def lane_funcs(storage, accumulate64: bool, ground: bool, quadratic: bool):
         x: wp.array(dtype=st.vec3),
         v: wp.array(dtype=st.vec3),
         vertex_rest: wp.array(dtype=st.vec3),
-        near_flag: wp.array(dtype=wp.uint8),
+        near_list: wp.array(dtype=wp.int32),
     ) -> int: ...
 
     @wp.func_native(_move_snippet(storage, scalar, ground, quadratic, True))
@@ -374,7 +379,7 @@ def lane_funcs(storage, accumulate64: bool, ground: bool, quadratic: bool):
         v: wp.array(dtype=st.vec3),
         goal_sum: wp.array(dtype=vec3),
         inv_groups: wp.array(dtype=st.scalar),
-        near_flag: wp.array(dtype=wp.uint8),
+        near_list: wp.array(dtype=wp.int32),
     ) -> int: ...
 
     object_sums, group_sums, object_moments = sums_funcs

@@ -667,7 +667,7 @@ def step_kernel(storage, features: StepFeatures):
         static_held: wp.array(dtype=vec2),
         lane_sums_out: wp.array2d(dtype=scalar),
         lane_moments_out: wp.array2d(dtype=scalar),
-        near_flag: wp.array(dtype=wp.uint8),
+        near_list: wp.array(dtype=wp.int32),
         # Contacts out:
         object_lower_out: wp.array(dtype=wp.vec3f),
         object_upper_out: wp.array(dtype=wp.vec3f),
@@ -771,33 +771,27 @@ def step_kernel(storage, features: StepFeatures):
             W_rigid = zero
             if wp.static(bounces):
                 c_rigid, V_rigid, W_rigid = rigid_motion(r, bm, bmd, mv, mdv, mdd)
+            # Every vertex moves here, or (lanes) only those the native loop left near the ground.
+            count = end - start
             if wp.static(lanes):
-                # The vertices near the ground are left to move_vertex (their bounce and response).
-                near = lane_move(
+                count = lane_move(
                     start, end, is_quad, s, zero, c, TL, TS, TX, keep, ah, hg, h, org[2], ground_height,
-                    scalar(BOUNCE_MARGIN), x, v, vertex_rest, near_flag,
+                    scalar(BOUNCE_MARGIN), x, v, vertex_rest, near_list,
                 )  # fmt: skip
-                if near > 0:
-                    for i in range(start, end):
-                        if near_flag[i] != wp.uint8(0):
-                            d = goal_delta(i, zero, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
-                            move_vertex(
-                                i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed, vertex_pinned,
-                                ground_height, ground_restitution, ground_friction, colliders, org, x_old,
-                                v_extra, x, v, static_held, diag_goal,
-                            )  # fmt: skip
-            else:
-                for i in range(start, end):
-                    d = goal_delta(i, zero, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
-                    xn = move_vertex(
-                        i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed, vertex_pinned,
-                        ground_height, ground_restitution, ground_friction, colliders, org, x_old, v_extra, x,
-                        v, static_held, diag_goal,
-                    )  # fmt: skip
-                    if wp.static(f.collisions):
-                        new_m, new_md, lo, hi = add_to_bounds(
-                            scalar(vertex_mass[i]), xn, r0, new_m, new_md, lo, hi
-                        )
+            for k in range(start, start + count):
+                i = k
+                if wp.static(lanes):
+                    i = near_list[k]
+                d = goal_delta(i, zero, Sp, s, is_quad, c, TL, TS, TX, vertex_rest, x)
+                xn = move_vertex(
+                    i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed, vertex_pinned,
+                    ground_height, ground_restitution, ground_friction, colliders, org, x_old, v_extra, x,
+                    v, static_held, diag_goal,
+                )  # fmt: skip
+                if wp.static(f.collisions):
+                    new_m, new_md, lo, hi = add_to_bounds(
+                        scalar(vertex_mass[i]), xn, r0, new_m, new_md, lo, hi
+                    )
         if wp.static(f.clusters):
             if not single:
                 # Each vertex moves once all its groups' goals are in, to their mean (a sum
@@ -824,29 +818,27 @@ def step_kernel(storage, features: StepFeatures):
                     else:
                         r, m, md, mv, mdv, mdd = object_moments(start, end, vertex_mass, x, v)
                     c_rigid, V_rigid, W_rigid = rigid_motion(r, m, md, mv, mdv, mdd)
-                near = end - start
+                count = end - start
                 if wp.static(lanes):
-                    near = lane_move_summed(
+                    count = lane_move_summed(
                         start, end, keep, ah, hg, h, org[2], ground_height, scalar(BOUNCE_MARGIN), x, v,
-                        vertex_goal_sum, vertex_inv_group_count, near_flag,
+                        vertex_goal_sum, vertex_inv_group_count, near_list,
                     )  # fmt: skip
-                if near > 0:
-                    for i in range(start, end):
-                        moved = False
-                        if wp.static(lanes):
-                            moved = near_flag[i] == wp.uint8(0)
-                        if not moved:
-                            d = vertex_goal_sum[i] * scalar(vertex_inv_group_count[i])
-                            vertex_goal_sum[i] = vec3(scalar(0.0))
-                            xn = move_vertex(
-                                i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed,
-                                vertex_pinned, ground_height, ground_restitution, ground_friction, colliders,
-                                org, x_old, v_extra, x, v, static_held, diag_goal,
-                            )  # fmt: skip
-                            if wp.static(f.collisions):
-                                new_m, new_md, lo, hi = add_to_bounds(
-                                    scalar(vertex_mass[i]), xn, r0, new_m, new_md, lo, hi
-                                )
+                for k in range(start, start + count):
+                    i = k
+                    if wp.static(lanes):
+                        i = near_list[k]
+                    d = vertex_goal_sum[i] * scalar(vertex_inv_group_count[i])
+                    vertex_goal_sum[i] = vec3(scalar(0.0))
+                    xn = move_vertex(
+                        i, d, ah, keep, h, hg, c_rigid, V_rigid, W_rigid, bounce_speed, vertex_pinned,
+                        ground_height, ground_restitution, ground_friction, colliders, org, x_old, v_extra, x,
+                        v, static_held, diag_goal,
+                    )  # fmt: skip
+                    if wp.static(f.collisions):
+                        new_m, new_md, lo, hi = add_to_bounds(
+                            scalar(vertex_mass[i]), xn, r0, new_m, new_md, lo, hi
+                        )
         shift = vec3(scalar(0.0))
         if wp.static(local and not f.project):
             shift = rebase(o, vec3(x[start]), scalar(group_quad_inv_size[g0]), origin_out)
@@ -885,7 +877,7 @@ def shape_match(
         ],
         outputs=[
             state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
-            d.vertex_goal_sum, d.static_held, d.lane_sums, d.lane_moments, d.near_flag,
+            d.vertex_goal_sum, d.static_held, d.lane_sums, d.lane_moments, d.near_list,
             c.object_lower, c.object_upper, c.object_center, c.object_frame,
             diag.centroid, diag.apq, diag.rotation, diag.transform, diag.goal,
         ],

@@ -106,7 +106,8 @@ class StepData:
             [G, SUM_COLUMNS] (one row where the step kernel does not use them).
         lane_moments: each clustered object's bounce moments from there, shape
             [O, SUM_COLUMNS] (one row without clusters or the ground).
-        near_flag: vertices the lanes left to the kernel's own update, shape [V] (or 1).
+        near_list: each object's vertices that the lanes left to the kernel's own
+            update (near the ground), from its first vertex's index, shape [V] (or 1).
         woken: objects a moving neighbour marked this substep, shape [O] (size 1 without sleep).
         contact: the contact passes' buffers, or None without collisions.
         diagnostics: :class:`Diagnostics` (size 1 unless the solver writes them).
@@ -129,7 +130,7 @@ class StepData:
     static_held: wp.array
     lane_sums: wp.array
     lane_moments: wp.array
-    near_flag: wp.array
+    near_list: wp.array
     woken: wp.array
     contact: ContactScratch | None
     diagnostics: Diagnostics
@@ -198,7 +199,7 @@ def _step_data(model: Model, dt: float, features: StepFeatures, shards: int, dia
             static_held=wp.zeros(nv, dtype=ct.vec2),
             lane_sums=wp.zeros((m.group_count if lanes else 1, SUM_COLUMNS), dtype=compute),
             lane_moments=wp.zeros((m.object_count if lanes and clustered else 1, SUM_COLUMNS), dtype=compute),
-            near_flag=wp.zeros(m.vertex_count if lanes else 1, dtype=wp.uint8),
+            near_list=wp.zeros(m.vertex_count if lanes else 1, dtype=wp.int32),
             woken=wp.zeros(m.object_count if m.sleep else 1, dtype=wp.int32),
             contact=contact_scratch(m, compute, shards) if colliding else None,
             diagnostics=Diagnostics(
