@@ -12,7 +12,7 @@ import pytest
 
 from shapematch_warp.args import int_at_least, int_list, number_above, number_at_least, resolve_device
 from shapematch_warp.cli import main as cli_main
-from tools import pile, rest
+from tools import bench_ab, pile, rest
 
 BENCH = ["bench", "--quick", "--no-numpy", "--only", "large"]
 PILE = ["pile", "--sizes", "10"]
@@ -50,10 +50,11 @@ BAD = [
     (["tradeoff", "--ref-start", "64", "--ref-max", "32"], "--ref-max (32) must be >= --ref-start (64)"),
     # --quick takes an asked-for reference start (it ignored it before) against its own cap of 32.
     (["tradeoff", "--quick", "--ref-start", "64"], "--ref-max (32) must be >= --ref-start (64)"),
+    (["bench_ab", "HEAD", "--settle", "-1"], "argument --settle: must be a finite number >= 0"),
 ]
 
 
-TOOLS = {"pile": pile.main, "rest": rest.main}
+TOOLS = {"pile": pile.main, "rest": rest.main, "bench_ab": bench_ab.main}
 
 
 def _prog(argv: list[str]) -> str:

@@ -8,7 +8,10 @@ round times one frame (``--substeps`` substeps) of every version on its own
 copy of the bench's icospheres (``shapematch bench``'s rows), and the best
 round of each is kept [vertex-steps/s]. Both run the same settings (the
 production preset's by default); ``--reassociate`` adds a third column, this
-checkout with ``Solver(reassociate=True)``.
+checkout with ``Solver(reassociate=True)``. The timed frames start from the
+drop, in the air, as in ``shapematch bench``; ``--settle S`` starts them
+instead from each version's own state S seconds later (S = 2.5: the
+icospheres have landed, bounced and rest on the ground).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 import warp as wp
 
 from shapematch_warp import bench
-from shapematch_warp.args import int_at_least
+from shapematch_warp.args import int_at_least, number_at_least
 from shapematch_warp.solver import Solver
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -60,8 +63,11 @@ def import_base(commit: str, into: Path):
     return importlib.import_module("shapematch_base")
 
 
-def measure(case, versions, substeps: int, rounds: int) -> list[float]:
-    """Best rate [vertex-steps/s] of each ``(build_icospheres, Solver, kwargs)`` in ``versions``."""
+def measure(case, versions, substeps: int, rounds: int, settle: float = 0.0) -> list[float]:
+    """Best rate [vertex-steps/s] of each ``(build_icospheres, Solver, kwargs)`` in ``versions``.
+
+    Timed frames start ``settle`` seconds after the drop (at 60 frames/s).
+    """
     _label, objects, subdiv, model_name, clusters = case
     dt = 1.0 / (60 * substeps)
     runs = []
@@ -70,18 +76,21 @@ def measure(case, versions, substeps: int, rounds: int) -> list[float]:
         solver = solver_cls(model, dt, **kwargs)
         state, contacts = model.state(), model.contacts()
         solver.advance(state, substeps, contacts)  # compile, capture and warm up
-        runs.append((model, solver, state, contacts))
+        solver.advance(state, substeps * round(60 * settle), contacts)
+        start = model.state()
+        start.assign(state)
+        runs.append((start, solver, state, contacts))
     best = [math.inf] * len(runs)
     for r in range(rounds):
-        for k, (model, solver, state, contacts) in enumerate(runs):
+        for k, (start, solver, state, contacts) in enumerate(runs):
             if r % 4 == 0:
-                state.assign(model.state())  # the objects stay in the air, as in shapematch bench
+                state.assign(start)  # in the air from the drop, or on the ground after --settle
             t0 = time.perf_counter()
             solver.advance(state, substeps, contacts)
             best[k] = min(best[k], time.perf_counter() - t0)
     for _model, solver, *_ in runs:
         solver.close()
-    vertex_steps = runs[0][0].vertex_count * substeps
+    vertex_steps = runs[0][2].x.shape[0] * substeps
     return [vertex_steps / b for b in best]
 
 
@@ -91,9 +100,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--substeps", type=int_at_least(1), default=bench.PRODUCTION["substeps"])
     p.add_argument("--rounds", type=int_at_least(1), default=16, help="timed frames per version and case")
     p.add_argument("--reassociate", action="store_true", help="also this checkout with reassociate=True")
+    after = "time the frames from S seconds after the drop"
+    p.add_argument("--settle", type=number_at_least(0.0), default=0.0, metavar="S", help=after)
     p.add_argument("--only", default=None, help="run only cases whose model contains this")
     p.add_argument("--markdown", action="store_true", help="print a BENCHMARKS.md section")
-    args = p.parse_args(argv)
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
     wp.config.log_level = wp.LOG_WARNING
     settings = {k: bench.PRODUCTION[k] for k in ("polar", "polar_iterations", "accumulate64")}
     with tempfile.TemporaryDirectory() as tmp:
@@ -116,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         for case in CASES:
             if args.only and args.only not in case[3]:
                 continue
-            rates = measure(case, versions, args.substeps, args.rounds)
+            rates = measure(case, versions, args.substeps, args.rounds, args.settle)
             rows.append((case, rates))
             groups = f", {case[4]} clusters" if case[4] > 1 else ""
             print(f"  {case[0]} {case[3]}{groups}: " + ", ".join(f"{n} {r / 1e6:.1f} M/s" for n, r in
