@@ -1,22 +1,24 @@
-"""The two vertex passes of a single-group object as native loops that clang vectorises (CPU).
+"""The vertex loops of the shape-match kernel as native loops that clang vectorises (CPU).
 
 Warp's CPU code runs one object per thread as scalar code. These
-``wp.func_native`` snippets do the same passes over an object's contiguous
-vertices in :data:`LANES` independent lanes (lane j takes vertices j, j + 8,
-...), which clang compiles to SIMD; the shape-match kernel
-(``kernels/shape_match.py``) calls them where ``StepFeatures.lanes``:
+``wp.func_native`` snippets do the kernel's vertex passes
+(``kernels/shape_match.py``, where ``StepFeatures.lanes``) in
+:data:`LANES` independent lanes (lane j takes vertices j, j + 8, ...),
+which clang compiles to SIMD (:func:`lane_funcs`):
 
-- :func:`lane_sums`: Σ m, Σ m q, Σ m d, Σ m d qᵀ (d = x - r, r the first
-  vertex), the quadratic blocks Σ m d q²ᵀ and Σ m d q×ᵀ, and the bounce's
-  moments Σ m v, Σ m d × v, Σ m d dᵀ; each lane sums in the compute
-  precision and the lanes are added pairwise, in a fixed order;
-- :func:`lane_move`: every vertex's goal offset d = (c - x) + T q~, velocity
-  keep v + (alpha/h) d + h g and position x + h v, stored where the vertex
-  is predicted more than ``BOUNCE_MARGIN`` above the ground; nearer ones are
-  left as they were and flagged for the kernel's own vertex update.
+- the sums of a group (Σ m, Σ m q, Σ m d, Σ m d qᵀ with d = x - r, the
+  quadratic blocks) and of an object (the bounce's moments Σ m v,
+  Σ m d × v, Σ m d dᵀ): each lane sums in the compute precision and the
+  lanes are added pairwise in a fixed order;
+- the goal offsets g - x of a cluster, added into the vertices' goal sums;
+- the move: velocity keep v + (alpha/h) (g - x) + h g and position x + h v,
+  stored where the vertex is predicted more than ``BOUNCE_MARGIN`` above
+  the ground; nearer ones are left untouched and listed for the kernel's
+  own vertex update (their bounce and the ground's response).
 
-Used for objects without pins or plasticity, in Müller's substep with no
-collider but the ground. Arrays must be contiguous.
+Used in Müller's substep with at most the ground, without pins,
+plasticity or diagnostics (:func:`~.shape_match.uses_lanes`). Arrays
+must be contiguous (Warp's own allocations are).
 """
 
 import functools

@@ -17,11 +17,12 @@ overlapping groups, §4.4):
 
 Every group is matched against the positions at the start of the substep.
 An object's vertices stay in cache between the passes, which is why the
-stages are fused. In a collision scene the same kernel is a projection
-(``StepFeatures.project``, ``kernels/project.py``): x += alpha (g - x) and
-v = (x - x_old)/h + v_extra. Features a scene does not use are compiled out
-with ``wp.static``: :func:`step_kernel` builds one kernel per precision and
-:class:`StepFeatures`.
+stages are fused. On the CPU (``StepFeatures.lanes``) the passes of 1 and 3
+are native loops that clang vectorises (``kernels/lanes.py``). In a
+collision scene the same kernel is a projection (``StepFeatures.project``,
+``kernels/project.py``): x += alpha (g - x) and v = (x - x_old)/h + v_extra.
+Features a scene does not use are compiled out with ``wp.static``:
+:func:`step_kernel` builds one kernel per precision and :class:`StepFeatures`.
 """
 
 import functools
