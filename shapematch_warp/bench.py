@@ -12,8 +12,8 @@ measured in one process against two baselines run alternately with it
 
 A row's throughput is the best of several repetitions of one frame
 (``substeps`` substeps), in vertex-steps/s. The solver runs the production
-preset's settings unless ``--substeps``, ``--polar``, ``--polar-iterations``
-or ``--reassociate`` say otherwise.
+preset's settings unless ``--substeps``, ``--polar``, ``--polar-iterations``,
+``--reassociate`` or ``--no-lanes`` say otherwise.
 
 ``--features`` measures instead what compiling out unused features is worth:
 the same feature-free objects (no ground, colliders, pins, clusters,
@@ -453,6 +453,10 @@ def main(argv: list[str] | None = None) -> int:
         "--reassociate", action="store_true",
         help="compile the step kernel at -O3 with reassociated sums (Solver(reassociate=True))",
     )  # fmt: skip
+    p.add_argument(
+        "--no-lanes", action="store_true",
+        help="Warp's scalar vertex loops instead of the vectorised native ones (Solver(lanes=False))",
+    )  # fmt: skip
     p.add_argument("--threads", type=int_at_least(1), default=None, help="CPU shards (default: CPU count)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy baseline (slow)")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
@@ -485,6 +489,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads,
         "accumulate64": PRODUCTION["accumulate64"],
         "reassociate": args.reassociate,
+        "lanes": not args.no_lanes,
     }
     big, small = (1000, 10000) if not args.quick else (20, 50)
     if args.objects is not None:
@@ -545,7 +550,8 @@ def _settings_line(args: argparse.Namespace) -> str:
     polar = args.polar + (f" x {args.polar_iterations}" if args.polar == "iterative" else "")
     return (
         f"device {wp.get_device()}, polar {polar}, {args.substeps} substeps per frame, threads "
-        f"{args.threads or 'auto'}, reassociate {'on' if args.reassociate else 'off'}"
+        f"{args.threads or 'auto'}, reassociate {'on' if args.reassociate else 'off'}, "
+        f"lanes {'off' if args.no_lanes else 'on'}"
     )
 
 
