@@ -144,9 +144,9 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {case[0]} | {case[3]} | {case[4]} | " + " | ".join(cells) + " |")
     table = "\n".join(lines)
     if args.markdown:
-        heading = bench.section_heading(
-            f"This checkout against {args.base}", "python -m tools.bench_ab", argv
-        )
+        title = f"This checkout against {args.base}"
+        title += f", from {args.settle:g} s after the drop" if args.settle > 0 else ", in the air"
+        heading = bench.section_heading(title, "python -m tools.bench_ab", argv)
         print(f"{heading}\n\n{table}")
     else:
         print(table)
