@@ -54,6 +54,10 @@ REBASE_DISTANCE = 4.0
 # cannot touch it this substep (the margin covers the prediction's rounding).
 BOUNCE_MARGIN = 1.0e-3
 
+# A clustered object of at most this many groups sums them with vertex masks
+# (``Solver``'s vertex_group_mask, bit j: group j of the object) instead of gathers.
+MASK_GROUPS = 32
+
 
 @dataclass(frozen=True)
 class StepFeatures:
@@ -453,13 +457,15 @@ def cluster_funcs(storage, features: StepFeatures):
     fit_group = goal_map_funcs(storage, f)
     group_sums, goal_delta = group_funcs(storage, f)
     lanes = uses_lanes(f)
-    _object_sums, lane_group_sums, _moments, lane_goal_sums, _move, _move_summed = lane_funcs(
-        storage, f.accumulate64, f.ground, f.quadratic
-    )
-    read_sums, _read_moments = read_sums_func(scalar, f.ground, f.quadratic)
+    native = lane_funcs(storage, f.accumulate64, f.ground, f.quadratic)
+    lane_group_sums, lane_goal_sums = native.group_sums, native.goal_sums
+    masked_sums, masked_goals = native.masked_group_sums, native.masked_goal_sums
+    read_sums, _read_moments, _read_mass_moments, _reach = read_sums_func(scalar, f.quadratic)
 
     @wp.func
     def cluster_goals(
+        start: int,
+        end: int,
         g0: int,
         g1: int,
         model: int,
@@ -487,6 +493,7 @@ def cluster_funcs(storage, features: StepFeatures):
         group_plastic: wp.array(dtype=st.mat33),
         vertex_goal_sum: wp.array(dtype=vec3),
         lane_sums_out: wp.array2d(dtype=scalar),
+        vertex_group_mask: wp.array(dtype=wp.int32),
         diag_centroid: wp.array(dtype=st.vec3),
         diag_apq: wp.array(dtype=st.mat39),
         diag_rotation: wp.array(dtype=st.mat33),
@@ -494,6 +501,9 @@ def cluster_funcs(storage, features: StepFeatures):
     ):
         frame = wp.identity(3, dtype=scalar)
         Sp = wp.identity(3, dtype=scalar)
+        masked = False
+        if wp.static(lanes):
+            masked = g1 - g0 <= MASK_GROUPS
         for g in range(g0, g1):
             if wp.static(f.plasticity):
                 Sp = mat33(group_plastic[g])
@@ -505,13 +515,19 @@ def cluster_funcs(storage, features: StepFeatures):
             if wp.static(f.pins):
                 pw = scalar(group_pin_weight[g])
             if wp.static(lanes):
-                r = vec3(x[group_members[m0]])
-                lane_group_sums(
-                    g, m0, m1, is_quad, s, x, v, vertex_rest, vertex_mass, group_members, qc, lane_sums_out
-                )
-                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd = read_sums(
-                    lane_sums_out, g, is_quad
-                )
+                first = group_members[m0]
+                r = vec3(x[first])
+                if masked:
+                    masked_sums(
+                        g, start, end, first, g - g0, is_quad, s, x, v, vertex_rest, vertex_mass,
+                        vertex_group_mask, qc, lane_sums_out,
+                    )  # fmt: skip
+                else:
+                    lane_group_sums(
+                        g, m0, m1, is_quad, s, x, v, vertex_rest, vertex_mass, group_members, qc,
+                        lane_sums_out,
+                    )  # fmt: skip
+                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x = read_sums(lane_sums_out, g, is_quad)
             else:
                 r, sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, _mv, _mdv, _mdd, _bm, _bmd = group_sums(
                     m0, m1, True, False, qc, Sp, s, is_quad, pw, group_members, vertex_rest, vertex_mass,
@@ -529,9 +545,15 @@ def cluster_funcs(storage, features: StepFeatures):
                 diag_centroid[g] = st.vec3(c + org)
             c = c - t0
             if wp.static(lanes):
-                lane_goal_sums(
-                    m0, m1, is_quad, s, qc, c, TL, TS, TX, x, vertex_rest, group_members, vertex_goal_sum
-                )
+                if masked:
+                    masked_goals(
+                        start, end, g - g0, is_quad, s, qc, c, TL, TS, TX, x, vertex_rest, vertex_group_mask,
+                        vertex_goal_sum,
+                    )  # fmt: skip
+                else:
+                    lane_goal_sums(
+                        m0, m1, is_quad, s, qc, c, TL, TS, TX, x, vertex_rest, group_members, vertex_goal_sum
+                    )
             else:
                 for k in range(m0, m1):
                     i = group_members[k]
@@ -614,10 +636,10 @@ def step_kernel(storage, features: StepFeatures):
     rebase = rebase_func(scalar)
     bounces = (not f.project) and (f.ground or f.colliders)
     lanes = uses_lanes(f)
-    lane_sums, _group_sums, lane_moments, _goal_sums, lane_move, lane_move_summed = lane_funcs(
-        storage, f.accumulate64, f.ground, f.quadratic
-    )
-    read_sums, read_moments = read_sums_func(scalar, f.ground, f.quadratic)
+    native = lane_funcs(storage, f.accumulate64, f.ground, f.quadratic)
+    lane_sums, lane_moments, lane_move = native.object_sums, native.moments, native.move
+    lane_mass_moments, lane_move_summed = native.object_moments, native.move_summed
+    read_sums, read_moments, read_mass_moments, lane_reach = read_sums_func(scalar, f.quadratic)
 
     @wp.kernel(enable_backward=False, module="unique", module_options=cpu_module_options(f.reassociate))
     def shape_match_step(
@@ -653,6 +675,7 @@ def step_kernel(storage, features: StepFeatures):
         plastic_h: scalar,
         object_alpha: wp.array(dtype=st.scalar),
         object_keep: wp.array(dtype=st.scalar),
+        vertex_group_mask: wp.array(dtype=wp.int32),
         x_old: wp.array(dtype=st.vec3),
         v_extra: wp.array(dtype=vec3),
         # State in:
@@ -734,22 +757,13 @@ def step_kernel(storage, features: StepFeatures):
             if wp.static(lanes):
                 r = vec3(x[start])
                 lane_sums(
-                    g0,
-                    start,
-                    end,
-                    is_quad,
-                    s,
-                    x,
-                    v,
-                    vertex_rest,
-                    vertex_mass,
-                    group_members,
-                    zero,
+                    g0, start, end, is_quad, s, x, v, vertex_rest, vertex_mass, group_members, zero,
                     lane_sums_out,
-                )
-                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x, mv, mdv, mdd = read_sums(
-                    lane_sums_out, g0, is_quad
-                )
+                )  # fmt: skip
+                sum_m, sum_mq, sum_md, apq, apq_sq, apq_x = read_sums(lane_sums_out, g0, is_quad)
+                mv = zero
+                mdv = zero
+                mdd = mat33(scalar(0.0))
                 bm = sum_m
                 bmd = sum_md
             else:
@@ -770,14 +784,28 @@ def step_kernel(storage, features: StepFeatures):
             c_rigid = zero
             V_rigid = zero
             W_rigid = zero
+            reach = True
+            if wp.static(lanes and f.ground):
+                # The bounce's moments only where a vertex may come near the ground.
+                reach = lane_reach(
+                    lane_sums_out, g0, r, c, TL, TS, TX, s, is_quad, keep, ah, hg, h, org[2], ground_height,
+                    scalar(BOUNCE_MARGIN),
+                )  # fmt: skip
+                if reach:
+                    lane_moments(
+                        g0, start, end, is_quad, s, x, v, vertex_rest, vertex_mass, group_members, zero,
+                        lane_sums_out,
+                    )  # fmt: skip
+                    mv, mdv, mdd = read_moments(lane_sums_out, g0)
             if wp.static(bounces):
-                c_rigid, V_rigid, W_rigid = rigid_motion(r, bm, bmd, mv, mdv, mdd)
+                if reach:
+                    c_rigid, V_rigid, W_rigid = rigid_motion(r, bm, bmd, mv, mdv, mdd)
             # Every vertex moves here, or (lanes) only those the native loop left near the ground.
             count = end - start
             if wp.static(lanes):
                 count = lane_move(
-                    start, end, is_quad, s, zero, c, TL, TS, TX, keep, ah, hg, h, org[2], ground_height,
-                    scalar(BOUNCE_MARGIN), x, v, vertex_rest, near_list,
+                    start, end, reach, is_quad, s, zero, c, TL, TS, TX, keep, ah, hg, h, org[2],
+                    ground_height, scalar(BOUNCE_MARGIN), x, v, vertex_rest, near_list,
                 )  # fmt: skip
             for k in range(start, start + count):
                 i = k
@@ -798,12 +826,11 @@ def step_kernel(storage, features: StepFeatures):
                 # Each vertex moves once all its groups' goals are in, to their mean (a sum
                 # would raise the effective alpha above 1).
                 frame = cluster_goals(
-                    g0, g1, model, fit, is_quad, beta, plastic_h, plastic, org, group_member_start,
-                    group_members, group_rest_center, group_quad_inv_size, group_aqq_inv, group_aqq_inv_sqrt,
-                    group_aqq_inv_quad, group_quad_mean, group_pin_weight, vertex_rest, vertex_mass,
-                    vertex_pinned, x, v,
-                    group_rotation_out, group_plastic_out, vertex_goal_sum, lane_sums_out, diag_centroid,
-                    diag_apq, diag_rotation, diag_transform,
+                    start, end, g0, g1, model, fit, is_quad, beta, plastic_h, plastic, org,
+                    group_member_start, group_members, group_rest_center, group_quad_inv_size, group_aqq_inv,
+                    group_aqq_inv_sqrt, group_aqq_inv_quad, group_quad_mean, group_pin_weight, vertex_rest,
+                    vertex_mass, vertex_pinned, x, v, group_rotation_out, group_plastic_out, vertex_goal_sum,
+                    lane_sums_out, vertex_group_mask, diag_centroid, diag_apq, diag_rotation, diag_transform,
                 )  # fmt: skip
                 c_rigid = zero
                 V_rigid = zero
@@ -811,11 +838,11 @@ def step_kernel(storage, features: StepFeatures):
                 if wp.static(bounces):
                     if wp.static(lanes):
                         r = vec3(x[start])
-                        lane_moments(
+                        lane_mass_moments(
                             o, start, end, is_quad, s, x, v, vertex_rest, vertex_mass, group_members, zero,
                             lane_moments_out,
                         )  # fmt: skip
-                        m, md, mv, mdv, mdd = read_moments(lane_moments_out, o)
+                        m, md, mv, mdv, mdd = read_mass_moments(lane_moments_out, o)
                     else:
                         r, m, md, mv, mdv, mdd = object_moments(start, end, vertex_mass, x, v)
                     c_rigid, V_rigid, W_rigid = rigid_motion(r, m, md, mv, mdv, mdd)
@@ -873,7 +900,7 @@ def shape_match(
             m.group_pin_weight,
             m.vertex_rest, m.vertex_mass, m.vertex_pinned, m.vertex_inv_group_count, m.colliders,
             shard.first, d.h, d.gravity, *d.ground, d.bounce_speed, d.plastic_h, d.object_alpha,
-            d.object_keep, d.x_old, d.v_extra,
+            d.object_keep, d.vertex_group_mask, d.x_old, d.v_extra,
             state.asleep,
         ],
         outputs=[

@@ -36,7 +36,7 @@ from .kernels import collide, project, sleep
 from .kernels.collide import ContactFeatures, ContactScratch, contact_scratch
 from .kernels.lanes import SUM_COLUMNS
 from .kernels.polar import POLAR_METHODS
-from .kernels.shape_match import StepFeatures, shape_match, uses_lanes
+from .kernels.shape_match import MASK_GROUPS, StepFeatures, shape_match, uses_lanes
 from .kernels.sleep import SleepFeatures
 from .kernels.types import compute_scalar, types_for
 from .model import Contacts, Model, State
@@ -97,6 +97,8 @@ class StepData:
         object_alpha: alpha of one shape match, min(1, k h²) (or the raw alpha)
             spread over the projections, 1 - (1 - alpha)^(1/projections), shape [O].
         object_keep: velocity kept per substep, exp(-c h), shape [O].
+        vertex_group_mask: bit j set where the vertex is in group j of its object, for
+            clustered objects of at most ``MASK_GROUPS`` groups with lanes, shape [V] (or 1).
         vertex_goal_sum: clustered objects' goal sums, shape [V] (size 1 without clusters).
         x_old: positions at the start of a collision substep (as ``State.x``), shape [V].
         v_extra: velocity of a bounce the motion does not show [m/s], shape [V].
@@ -124,6 +126,7 @@ class StepData:
     plastic_h: float
     object_alpha: wp.array
     object_keep: wp.array
+    vertex_group_mask: wp.array
     vertex_goal_sum: wp.array
     x_old: wp.array
     v_extra: wp.array
@@ -151,6 +154,21 @@ def _split_shards(model: Model, n: int) -> list[Shard]:
     bounds = sorted(set(bounds))
     ranges = [(a, b - a) for a, b in itertools.pairwise(bounds) if b > a]
     return [Shard(first, count, k) for k, (first, count) in enumerate(ranges)]
+
+
+def _group_masks(m: Model) -> np.ndarray:
+    """Per vertex, bit j set where it is in group j of its object (objects of <= MASK_GROUPS groups)."""
+    mask = np.zeros(m.vertex_count, dtype=np.uint32)
+    group_start = m.host_object_group_start
+    member_start = m.group_member_start.numpy()
+    members = m.group_members.numpy()
+    for o in range(m.object_count):
+        g0, g1 = int(group_start[o]), int(group_start[o + 1])
+        if g1 - g0 < 2 or g1 - g0 > MASK_GROUPS:
+            continue
+        for j, g in enumerate(range(g0, g1)):
+            mask[members[member_start[g] : member_start[g + 1]]] |= np.uint32(1 << j)
+    return mask.view(np.int32)
 
 
 def _step_data(model: Model, dt: float, features: StepFeatures, shards: int, diagnostics: bool) -> StepData:
@@ -193,6 +211,7 @@ def _step_data(model: Model, dt: float, features: StepFeatures, shards: int, dia
             plastic_h=compute(dt / projections),
             object_alpha=wp.array(alpha, dtype=m.scalar),
             object_keep=wp.array(keep, dtype=m.scalar),
+            vertex_group_mask=wp.array(_group_masks(m) if lanes and m.has_clusters else [0], dtype=wp.int32),
             vertex_goal_sum=wp.zeros(m.vertex_count if m.has_clusters else 1, dtype=ct.vec3),
             x_old=wp.zeros(nv, dtype=st.vec3),
             v_extra=wp.zeros(nv, dtype=ct.vec3),

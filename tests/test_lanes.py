@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from shapematch_warp import Clusters, Material, ModelBuilder, Solver
-from shapematch_warp.kernels.shape_match import uses_lanes
+from shapematch_warp.kernels.shape_match import MASK_GROUPS, uses_lanes
 from shapematch_warp.meshes import make_primitive
 
 DT = 1.0 / 240.0
@@ -72,10 +72,14 @@ def test_lanes_follow_the_warp_loops(precision, ground):
 
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_clustered_lanes_follow_the_warp_loops(precision):
-    # Objects of 42 and 162 vertices in 2 x 2 x 2 overlapping clusters, beside unclustered ones.
-    model = _batch(precision, True, models=("linear", "quadratic"), clusters=Clusters(count=(2, 2, 2)))
-    assert model.has_clusters
+@pytest.mark.parametrize("cells", [2, 4])
+def test_clustered_lanes_follow_the_warp_loops(precision, cells):
+    # Objects of 42 and 162 vertices in n x n x n overlapping clusters, beside unclustered
+    # ones: at n = 2 every object sums its groups with vertex masks, at n = 4 the
+    # 162-vertex ones have 64 groups, more than the masks hold, and gather their members.
+    model = _batch(precision, True, models=("linear", "quadratic"), clusters=Clusters(count=(cells,) * 3))
+    groups = np.diff(model.host_object_group_start).max()
+    assert (groups <= MASK_GROUPS) == (cells == 2)
     fast, x_lanes, v_lanes = _run(model, True, 360)
     _, x_warp, v_warp = _run(model, False, 360)
     assert uses_lanes(fast.features)
