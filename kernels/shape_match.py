@@ -54,9 +54,12 @@ REBASE_DISTANCE = 4.0
 # cannot touch it this substep (the margin covers the prediction's rounding).
 BOUNCE_MARGIN = 1.0e-3
 
-# A clustered object of at most this many groups sums them with vertex masks
-# (``Solver``'s vertex_group_mask, bit j: group j of the object) instead of gathers.
+# A clustered object of at most MASK_GROUPS groups sums them with vertex masks
+# (``Solver``'s vertex_group_mask, bit j: group j of the object) instead of
+# gathering their members, where that visits at most MASK_VISITS vertices per
+# member (a masked pass visits all the object's vertices for each group).
 MASK_GROUPS = 32
+MASK_VISITS = 3
 
 
 @dataclass(frozen=True)
@@ -503,7 +506,9 @@ def cluster_funcs(storage, features: StepFeatures):
         Sp = wp.identity(3, dtype=scalar)
         masked = False
         if wp.static(lanes):
-            masked = g1 - g0 <= MASK_GROUPS
+            visits = (g1 - g0) * (end - start)
+            members = group_member_start[g1] - group_member_start[g0]
+            masked = g1 - g0 <= MASK_GROUPS and visits <= MASK_VISITS * members
         for g in range(g0, g1):
             if wp.static(f.plasticity):
                 Sp = mat33(group_plastic[g])

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from shapematch_warp import Clusters, Material, ModelBuilder, Solver
-from shapematch_warp.kernels.shape_match import MASK_GROUPS, uses_lanes
+from shapematch_warp.kernels.shape_match import MASK_GROUPS, MASK_VISITS, uses_lanes
 from shapematch_warp.meshes import make_primitive
 
 DT = 1.0 / 240.0
@@ -42,6 +42,20 @@ def _batch(precision: str, ground: bool, models=("rigid", "linear", "quadratic")
             )  # fmt: skip
             k += 1
     return b.finalize(device="cpu", precision=precision)
+
+
+def _masked(model) -> list[bool]:
+    # Per clustered object, whether the kernel sums its groups with vertex masks (else gathers).
+    groups, verts = model.host_object_group_start, model.host_object_vertex_start
+    members = model.group_member_start.numpy()
+    out = []
+    for o in range(model.object_count):
+        n = int(groups[o + 1] - groups[o])
+        if n > 1:
+            visits = n * int(verts[o + 1] - verts[o])
+            count = int(members[groups[o + 1]] - members[groups[o]])
+            out.append(n <= MASK_GROUPS and visits <= MASK_VISITS * count)
+    return out
 
 
 def _run(model, lanes: bool, substeps: int, accumulate64: bool = True):
@@ -75,11 +89,11 @@ def test_lanes_follow_the_warp_loops(precision, ground):
 @pytest.mark.parametrize("cells", [2, 4])
 def test_clustered_lanes_follow_the_warp_loops(precision, cells):
     # Objects of 42 and 162 vertices in n x n x n overlapping clusters, beside unclustered
-    # ones: at n = 2 every object sums its groups with vertex masks, at n = 4 the
-    # 162-vertex ones have 64 groups, more than the masks hold, and gather their members.
+    # ones: at n = 2 every object sums its groups with vertex masks; at n = 4 (22 and 64
+    # groups) the masks would visit too many vertices, and they gather their members.
     model = _batch(precision, True, models=("linear", "quadratic"), clusters=Clusters(count=(cells,) * 3))
-    groups = np.diff(model.host_object_group_start).max()
-    assert (groups <= MASK_GROUPS) == (cells == 2)
+    masked = _masked(model)
+    assert masked == [cells == 2] * len(masked)
     fast, x_lanes, v_lanes = _run(model, True, 360)
     _, x_warp, v_warp = _run(model, False, 360)
     assert uses_lanes(fast.features)
