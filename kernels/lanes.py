@@ -11,8 +11,9 @@ which clang compiles to SIMD (:func:`lane_funcs`):
   Σ m d × v, Σ m d dᵀ): each lane sums in the compute precision and the
   lanes are added pairwise in a fixed order;
 - the goal offsets g - x of a cluster, added into the vertices' goal sums
-  (an object of at most 32 groups runs these two over its contiguous
-  vertices with a group bit mask per vertex instead of gathering members);
+  (an object of few groups runs these two over its contiguous vertices
+  with a group bit mask per vertex instead of gathering its members:
+  ``MASK_GROUPS`` in ``kernels/shape_match.py``);
 - the move: velocity keep v + (alpha/h) (g - x) + h g and position x + h v,
   stored where the vertex is predicted more than ``BOUNCE_MARGIN`` above
   the ground; nearer ones are left untouched and listed for the kernel's
@@ -21,7 +22,8 @@ which clang compiles to SIMD (:func:`lane_funcs`):
   and the bounce's moments (``reach``).
 
 Used in Müller's substep with at most the ground, without pins,
-plasticity or diagnostics (:func:`~.shape_match.uses_lanes`). Arrays
+plasticity, static colliders, object contact or diagnostics
+(:func:`~.shape_match.uses_lanes`). Arrays
 must be contiguous (Warp's own allocations are).
 """
 
