@@ -89,9 +89,9 @@ class StepFeatures:
             (``kernels/project.py``) instead of Müller's substep.
         reassociate: compile the CPU code at -O3 and let clang reassociate
             floating-point sums (:func:`~.types.cpu_module_options`).
-        lanes: on the CPU, an object of one group does its vertex passes as
-            vectorised native loops (``kernels/lanes.py``) where nothing but
-            the ground touches it (:func:`uses_lanes`).
+        lanes: on the CPU, the vertex passes run as vectorised native loops
+            (``kernels/lanes.py``) where nothing but the ground touches the
+            objects (:func:`uses_lanes`).
     """
 
     linear: bool = True
@@ -114,10 +114,11 @@ class StepFeatures:
 
 
 def uses_lanes(f: StepFeatures) -> bool:
-    """Whether a step kernel of ``f`` runs its single-group objects through ``kernels/lanes.py``.
+    """Whether a step kernel of ``f`` runs its vertex loops through ``kernels/lanes.py``.
 
     Only Müller's substep with at most the ground, without pins, plasticity,
-    collisions or diagnostics: the native loops have no code for those.
+    static colliders, collisions or diagnostics: the native loops have no
+    code for those.
     """
     excluded = f.project or f.colliders or f.collisions or f.pins or f.plasticity or f.diagnostics
     return f.lanes and not excluded
