@@ -158,17 +158,17 @@ def _split_shards(model: Model, n: int) -> list[Shard]:
 
 def _group_masks(m: Model) -> np.ndarray:
     """Per vertex, bit j set where it is in group j of its object (objects of <= MASK_GROUPS groups)."""
-    mask = np.zeros(m.vertex_count, dtype=np.uint32)
-    group_start = m.host_object_group_start
-    member_start = m.group_member_start.numpy()
-    members = m.group_members.numpy()
-    for o in range(m.object_count):
-        g0, g1 = int(group_start[o]), int(group_start[o + 1])
-        if g1 - g0 < 2 or g1 - g0 > MASK_GROUPS:
-            continue
-        for j, g in enumerate(range(g0, g1)):
-            mask[members[member_start[g] : member_start[g + 1]]] |= np.uint32(1 << j)
-    return mask.view(np.int32)
+    group_start = np.asarray(m.host_object_group_start, dtype=np.int64)
+    member_start = m.group_member_start.numpy().astype(np.int64)
+    counts = np.diff(group_start)
+    group_object = np.repeat(np.arange(m.object_count), counts)
+    local = np.arange(m.group_count) - group_start[group_object]
+    eligible = (counts[group_object] > 1) & (counts[group_object] <= MASK_GROUPS)
+    bits = np.where(eligible, np.left_shift(np.uint64(1), local.astype(np.uint64)), np.uint64(0))
+    member_group = np.repeat(np.arange(m.group_count), np.diff(member_start))
+    mask = np.zeros(m.vertex_count, dtype=np.uint64)
+    np.bitwise_or.at(mask, m.group_members.numpy(), bits[member_group])
+    return mask.astype(np.uint32).view(np.int32)
 
 
 def _step_data(model: Model, dt: float, features: StepFeatures, shards: int, diagnostics: bool) -> StepData:
@@ -253,9 +253,9 @@ class Solver:
             that clang may reorder (``StepFeatures.reassociate``). Off by
             default: it is not faster on the CPU (``shapematch bench
             --reassociate`` measures it).
-        lanes: on the CPU, the vertex passes of objects of one group as
-            vectorised native loops (``StepFeatures.lanes``; the same sums in
-            another order). False runs Warp's scalar loops everywhere.
+        lanes: on the CPU, the vertex passes as vectorised native loops
+            (``StepFeatures.lanes``; the same sums in another order). False
+            runs Warp's scalar loops everywhere.
     """
 
     def __init__(
