@@ -73,12 +73,15 @@ def measure(case, versions, substeps: int, rounds: int, settle: float = 0.0) -> 
     runs = []
     for build, solver_cls, kwargs in versions:
         model = build(objects, subdiv, model_name, clusters=clusters)
+        vertex_count = model.vertex_count
         solver = solver_cls(model, dt, **kwargs)
         state, contacts = model.state(), model.contacts()
         solver.advance(state, substeps, contacts)  # compile, capture and warm up
-        solver.advance(state, substeps * round(60 * settle), contacts)
-        start = model.state()
-        start.assign(state)
+        start = model.state()  # the drop
+        if settle > 0:
+            state.assign(start)
+            solver.advance(state, substeps * round(60 * settle), contacts)
+            start.assign(state)
         runs.append((start, solver, state, contacts))
     best = [math.inf] * len(runs)
     for r in range(rounds):
@@ -88,9 +91,9 @@ def measure(case, versions, substeps: int, rounds: int, settle: float = 0.0) -> 
             t0 = time.perf_counter()
             solver.advance(state, substeps, contacts)
             best[k] = min(best[k], time.perf_counter() - t0)
-    for _model, solver, *_ in runs:
+    for _start, solver, *_ in runs:
         solver.close()
-    vertex_steps = runs[0][2].x.shape[0] * substeps
+    vertex_steps = vertex_count * substeps
     return [vertex_steps / b for b in best]
 
 
