@@ -360,7 +360,7 @@ def lane_funcs(storage, accumulate64: bool, ground: bool, quadratic: bool) -> La
       the moments;
     - ``object_moments(row, start, end, is_quad, s, ...)``: the moments
       alone, then Σ m and Σ m d (a clustered object's bounce;
-      :func:`read_sums_func`'s ``read_moments``);
+      :func:`read_sums_func`'s ``read_mass_moments``);
     - ``goal_sums(start, end, is_quad, s, qc, c, TL, TS, TX, x, vertex_rest,
       members, goal_sum)``: adds g - x of the cluster's goal map to
       ``goal_sum`` at each member;

@@ -696,7 +696,6 @@ def step_kernel(storage, features: StepFeatures):
         vertex_goal_sum: wp.array(dtype=vec3),
         static_held: wp.array(dtype=vec2),
         lane_sums_out: wp.array2d(dtype=scalar),
-        lane_moments_out: wp.array2d(dtype=scalar),
         near_list: wp.array(dtype=wp.int32),
         # Contacts out:
         object_lower_out: wp.array(dtype=wp.vec3f),
@@ -843,12 +842,13 @@ def step_kernel(storage, features: StepFeatures):
                 W_rigid = zero
                 if wp.static(bounces):
                     if wp.static(lanes):
+                        # Into the first group's row: its sums were read by cluster_goals.
                         r = vec3(x[start])
                         lane_mass_moments(
-                            o, start, end, is_quad, s, x, v, vertex_rest, vertex_mass, group_members, zero,
-                            lane_moments_out,
+                            g0, start, end, False, scalar(0.0), x, v, vertex_rest, vertex_mass, group_members,
+                            zero, lane_sums_out,
                         )  # fmt: skip
-                        m, md, mv, mdv, mdd = read_mass_moments(lane_moments_out, o)
+                        m, md, mv, mdv, mdd = read_mass_moments(lane_sums_out, g0)
                     else:
                         r, m, md, mv, mdv, mdd = object_moments(start, end, vertex_mass, x, v)
                     c_rigid, V_rigid, W_rigid = rigid_motion(r, m, md, mv, mdv, mdd)
@@ -911,7 +911,7 @@ def shape_match(
         ],
         outputs=[
             state.x, state.v, state.group_rotation, state.group_plastic, state.origin,
-            d.vertex_goal_sum, d.static_held, d.lane_sums, d.lane_moments, d.near_list,
+            d.vertex_goal_sum, d.static_held, d.lane_sums, d.near_list,
             c.object_lower, c.object_upper, c.object_center, c.object_frame,
             diag.centroid, diag.apq, diag.rotation, diag.transform, diag.goal,
         ],

@@ -104,10 +104,9 @@ class StepData:
         v_extra: velocity of a bounce the motion does not show [m/s], shape [V].
         static_held: what a vertex's static contacts held so far in the substep
             (depth [m], friction budget [m]), shape [V].
-        lane_sums: each group's vertex sums from ``kernels/lanes.py``, shape
+        lane_sums: each group's vertex sums from ``kernels/lanes.py`` (a clustered
+            object's bounce moments in its first group's row), shape
             [G, SUM_COLUMNS] (one row where the step kernel does not use them).
-        lane_moments: each clustered object's bounce moments from there, shape
-            [O, SUM_COLUMNS] (one row without clusters or the ground).
         near_list: each object's vertices that the lanes left to the kernel's own
             update (near the ground), from its first vertex's index, shape [V] (or 1).
         woken: objects a moving neighbour marked this substep, shape [O] (size 1 without sleep).
@@ -132,7 +131,6 @@ class StepData:
     v_extra: wp.array
     static_held: wp.array
     lane_sums: wp.array
-    lane_moments: wp.array
     near_list: wp.array
     woken: wp.array
     contact: ContactScratch | None
@@ -189,7 +187,6 @@ def _step_data(model: Model, dt: float, features: StepFeatures, shards: int, dia
     colliding = m.collisions is not None
     nv = m.vertex_count if colliding else 1
     lanes = uses_lanes(features)
-    clustered = m.has_clusters and m.ground is not None
     with wp.ScopedDevice(m.device):
         nd, gd = (m.vertex_count, m.group_count) if diagnostics else (1, 1)
         return StepData(
@@ -217,7 +214,6 @@ def _step_data(model: Model, dt: float, features: StepFeatures, shards: int, dia
             v_extra=wp.zeros(nv, dtype=ct.vec3),
             static_held=wp.zeros(nv, dtype=ct.vec2),
             lane_sums=wp.zeros((m.group_count if lanes else 1, SUM_COLUMNS), dtype=compute),
-            lane_moments=wp.zeros((m.object_count if lanes and clustered else 1, SUM_COLUMNS), dtype=compute),
             near_list=wp.zeros(m.vertex_count if lanes else 1, dtype=wp.int32),
             woken=wp.zeros(m.object_count if m.sleep else 1, dtype=wp.int32),
             contact=contact_scratch(m, compute, shards) if colliding else None,
